@@ -313,7 +313,11 @@ def bench_loader(
     result["loader_vs_decode_only"] = round(lo / fl, 3) if fl else None
     result["loader_uint8_vs_decode_only"] = round(phases["loader_uint8"]["samples_per_s"] / fl, 3) if fl else None
     if "online" in phases and phases["online"]["samples_per_s"]:
-        result["loader_vs_online"] = round(lo / phases["online"]["samples_per_s"], 2)
+        on = phases["online"]["samples_per_s"]
+        result["loader_vs_online"] = round(lo / on, 2)
+        result["loader_uint8_vs_online"] = round(phases["loader_uint8"]["samples_per_s"] / on, 2)
+        # The ceiling of loader / online: a loader cannot outrun the decode of its own images.
+        result["decode_only_vs_online"] = round(fl / on, 2)
     base_rss, big_rss = phases["loader"]["peak_rss_mb"], phases[f"loader_x{grow}"]["peak_rss_mb"]
     result[f"rss_growth_x{grow}"] = round(big_rss / base_rss, 3) if base_rss else None
     result["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
@@ -321,6 +325,7 @@ def bench_loader(
     result["cpu_loader_vs_decode_only"] = round(c["decode_only"] / c["loader"], 3)
     if "online" in c:
         result["cpu_loader_vs_online"] = round(c["online"] / c["loader"], 2)
+        result["cpu_decode_only_vs_online"] = round(c["online"] / c["decode_only"], 2)
     log("CPU per sample (this process, no workers): " + ", ".join(f"{k} {v:.1f} ms" for k, v in c.items())
         + f"  -> loader at {result['cpu_loader_vs_decode_only']:.0%} of the decode-only floor"
         + (f", {result['cpu_loader_vs_online']}x cheaper than online" if "online" in c else ""))
@@ -328,7 +333,8 @@ def bench_loader(
     log(f"bytes read per sample: shards {b['shards'] / 1e6:.2f} MB"
         + (f", KITTI files {b['kitti_files'] / 1e6:.2f} MB (online)" if "kitti_files" in b else ""))
     log(f"loader / decode-only = {result['loader_vs_decode_only']} (uint8 GPU path: {result['loader_uint8_vs_decode_only']})"
-        + (f"; loader / online = {result['loader_vs_online']}" if "loader_vs_online" in result else "")
+        + (f"; loader / online = {result['loader_vs_online']} (uint8: {result['loader_uint8_vs_online']}; "
+           f"ceiling, decode-only / online = {result['decode_only_vs_online']})" if "loader_vs_online" in result else "")
         + f"; peak RSS x{grow} data / x1 = {result[f'rss_growth_x{grow}']}"
         + f"; load average {result['load_avg_start']} -> {result['load_avg_end']} on {os.cpu_count()} CPUs (shared: figures are pessimistic)")
     return result

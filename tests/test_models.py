@@ -209,3 +209,49 @@ def test_freeze_detector_by_prefix():
 
 def test_backbone_config_is_dla34_by_default():
     assert BackboneConfig().levels == DLA34["levels"] and BackboneConfig().channels == DLA34["channels"]
+
+
+def test_object_cells_lists_valid_slots_and_resamples():
+    from monojsg.models.losses import object_cells
+
+    fg = torch.full((1, 4, 6), -1)
+    fg[0, 1:3, 2:4] = 0
+    fg[0, 0, 0] = 1  # slot 1 is not a valid object
+    mask = torch.tensor([[True, False]])
+    b, y, x, o = object_cells(fg, mask)
+    assert sorted(zip(y.tolist(), x.tolist())) == [(1, 2), (1, 3), (2, 2), (2, 3)] and o.tolist() == [0] * 4
+    b2, y2, x2, _ = object_cells(fg, mask, (8, 12))  # a finer grid: 4 cells per source cell
+    assert len(b2) == 16 and set(y2.tolist()) == {2, 3, 4, 5}
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_heading_loss_dense_covers_every_visible_cell(dense):
+    cfg = small_cfg()
+    cfg.loss.heading_dense = dense
+    model = build_model(cfg)
+    batch = make_fake_batch(2, 64, 128, seed=3, objects_per_image=3)
+    out = _oracle_outputs(batch, cfg)
+    ce_centre, res_centre = model._heading_loss(out["heading"], batch)
+    # the oracle encodes the heading at the centre cells only: centre-only loss ~0, dense loss not
+    assert (ce_centre.item() > 0.5) == dense and (res_centre.item() > 1e-3) == dense
+    # write each object's bin / residual on all its visible cells: the dense loss vanishes too
+    heading = out["heading"].clone()
+    fg = batch["fg_obj"]
+    for i in range(fg.shape[0]):
+        ys, xs = torch.nonzero(fg[i] >= 0, as_tuple=True)
+        for y, x in zip(ys.tolist(), xs.tolist()):
+            k = int(fg[i, y, x])
+            if not batch["mask"][i, k]:
+                continue
+            hb = int(batch["heading_bin"][i, k])
+            heading[i, :, y, x] = 0.0
+            heading[i, hb, y, x] = 20.0
+            heading[i, 12 + hb, y, x] = batch["heading_res"][i, k]
+    w = heading.shape[-1]
+    for i in range(fg.shape[0]):  # centre cells keep their own object's code (a centre may lie on a nearer object)
+        for k in torch.nonzero(batch["mask"][i])[:, 0]:
+            y, x = divmod(int(batch["indices"][i, k]), w)
+            heading[i, :, y, x] = out["heading"][i, :, y, x]
+            heading[i, int(batch["heading_bin"][i, k]), y, x] = 20.0
+    ce, res = model._heading_loss(heading, batch)
+    assert ce.item() < 1e-6 and res.item() < 1e-6

@@ -59,6 +59,11 @@ class LossConfig:
     dims: float = 1.0  # L1 on the log-ratio to the class mean
     heading_cls: float = 1.0  # 12-bin cross-entropy
     heading_res: float = 1.0  # L1 on the in-bin residual at the GT bin
+    #: supervise the heading on every visible-mask cell of an object (``fg_obj``), not only at its
+    #: centre cell (FCOS3D-style dense supervision). False → MonoDLE's centre-only loss. Dense is the
+    #: default: trained from scratch on the synthetic default, the centre-only heading classifier
+    #: stayed at chance (cross-entropy ≈ ln 12) for 1400 iterations (docs/training.md).
+    heading_dense: bool = True
     noc: float = 10.0  # L1 to lidar NOC (the official code's weight 10)
     noc_reproj: float = 1.0  # reprojection L1 (stride-4 px units) on visible cells without lidar
     focal_alpha: float = 2.0

@@ -11,7 +11,7 @@ from .config import ModelConfig
 from .decode import decode_proposals, proposals_to_kitti
 from .dla import DLASeg, load_pretrained_dla
 from .heads import CenterNetHeads
-from .losses import focal_loss, gather_at, laplacian_depth_loss, masked_mean, noc_losses
+from .losses import focal_loss, gather_at, laplacian_depth_loss, masked_mean, noc_losses, object_cells
 
 #: Parameter-name prefixes of the stage-1 detector (``model.freeze_detector`` freezes these).
 DETECTOR_PREFIXES: tuple[str, ...] = ("backbone.", "heads.")
@@ -95,13 +95,7 @@ class CenterNet3D(nn.Module):
         mean = self.mean_dims[cls]  # [B, K, 3]
         dims_target = torch.log(batch["dims"].float().clamp(min=1e-3) / mean)
         terms["dims"] = masked_mean((at("dims") - dims_target).abs(), m)
-        heading = at("heading")
-        nb = heading.shape[-1] // 2
-        hbin = batch["heading_bin"].clamp(0, nb - 1)
-        ce = torch.nn.functional.cross_entropy(heading[..., :nb].reshape(-1, nb), hbin.reshape(-1), reduction="none")
-        terms["heading_cls"] = masked_mean(ce.reshape(hbin.shape), mask)
-        res = heading[..., nb:].gather(-1, hbin.unsqueeze(-1))[..., 0]
-        terms["heading_res"] = masked_mean((res - batch["heading_res"].float()).abs(), mask)
+        terms["heading_cls"], terms["heading_res"] = self._heading_loss(outputs["heading"].float(), batch)
         noc_lidar, noc_reproj = noc_losses(
             outputs["noc"].float(),
             outputs["noc_log_scale"].float() if "noc_log_scale" in outputs else None,
@@ -115,6 +109,38 @@ class CenterNet3D(nn.Module):
         # Logged only: mean absolute depth error at the GT centres (m).
         weighted["depth_abs_err_m"] = masked_mean((depth - batch["depth"].float()).abs(), mask).detach()
         return total, weighted
+
+    def _heading_loss(self, heading_map: Tensor, batch: dict) -> tuple[Tensor, Tensor]:
+        """MonoDLE multi-bin heading loss: ``(cross-entropy, L1 on the GT bin's residual)``.
+
+        At the centre cells, plus (``loss.heading_dense``) at every other visible-mask cell of the
+        object (``fg_obj``; a cell that is some object's centre keeps that object's target), all
+        cells weighted alike. Targets are the object's ``heading_bin`` /
+        ``heading_res`` (alpha of the box centre) wherever the cell lies on the object.
+        """
+        mask = batch["mask"].bool()
+        nb = heading_map.shape[1] // 2
+        hbin = batch["heading_bin"].clamp(0, nb - 1)
+        hres = batch["heading_res"].float()
+        logits = gather_at(heading_map, batch["indices"])[mask]  # [N, 2·nb]
+        tbin, tres = hbin[mask], hres[mask]
+        if self.cfg.loss.heading_dense and "fg_obj" in batch:
+            h, w = heading_map.shape[-2:]
+            bi, yi, xi, oi = object_cells(batch["fg_obj"], mask, (h, w))
+            # a centre cell keeps its own object's target (it may lie on a nearer object's mask)
+            centre = torch.zeros(mask.shape[0], h * w, dtype=torch.bool, device=mask.device)
+            bm, km = torch.nonzero(mask, as_tuple=True)
+            centre[bm, batch["indices"][bm, km].clamp(0, h * w - 1)] = True
+            keep = ~centre[bi, yi * w + xi]
+            bi, yi, xi, oi = bi[keep], yi[keep], xi[keep], oi[keep]
+            logits = torch.cat([logits, heading_map[bi, :, yi, xi]])
+            tbin, tres = torch.cat([tbin, hbin[bi, oi]]), torch.cat([tres, hres[bi, oi]])
+        if logits.shape[0] == 0:
+            zero = heading_map.sum() * 0.0
+            return zero, zero
+        ce = torch.nn.functional.cross_entropy(logits[:, :nb], tbin)
+        res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
+        return ce, (res - tres).abs().mean()
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -34,6 +34,30 @@ def gather_at(feature: Tensor, indices: Tensor) -> Tensor:
     return flat.gather(2, idx).permute(0, 2, 1)
 
 
+def object_cells(obj_map: Tensor, mask: Tensor, size: tuple[int, int] | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The cells of a per-cell object-slot map that belong to a valid object.
+
+    Args:
+        obj_map: ``Tensor[B, h, w]`` object slot per cell, −1 for none (the batch's ``fg_obj`` /
+            ``noc_obj``). mask: ``Tensor[B, K]`` valid slots.
+        size: ``(H, W)`` of the map the cells index; when it differs from ``(h, w)`` the slot map is
+            sampled at the nearest cell centre.
+    Returns:
+        ``(b, y, x, slot)``, each ``Tensor[M]`` (int64), ``y, x`` in the ``size`` grid.
+    """
+    b, h, w = obj_map.shape
+    if size is not None and tuple(size) != (h, w):
+        hs, ws = size
+        ys = ((torch.arange(hs, device=obj_map.device) + 0.5) * h / hs).long().clamp(max=h - 1)
+        xs = ((torch.arange(ws, device=obj_map.device) + 0.5) * w / ws).long().clamp(max=w - 1)
+        obj_map = obj_map[:, ys][:, :, xs]
+    k = mask.shape[1]
+    safe = obj_map.long().clamp(0, k - 1)
+    ok = (obj_map >= 0) & mask.bool().gather(1, safe.reshape(b, -1)).reshape(obj_map.shape)
+    bi, yi, xi = torch.nonzero(ok, as_tuple=True)
+    return bi, yi, xi, safe[bi, yi, xi]
+
+
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     """Mean of ``values`` over the entries where ``mask`` (broadcastable, bool / 0-1) is set; 0 if none."""
     m = mask.to(values.dtype)
