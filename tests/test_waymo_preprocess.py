@@ -356,3 +356,46 @@ def test_real_v2_tables_decode(waymo_sample_root):
     hkp = pq.read_table(waymo_sample_root / "v2" / "camera_hkp" / f"{seg}.parquet", columns=["key.camera_name"])
     names = enum_values(hkp.column("key.camera_name"), CAMERA_NAMES)  # stored as strings in this file
     assert set(names.tolist()) <= set(range(1, 6)) and (names == 1).any()
+
+
+def test_waymo_shards_through_the_loader(v2_root, tmp_path):
+    """Waymo shards written by ``preprocess waymo`` stream through the training loader (Waymo preset,
+    2 workers); after the resize and the flip every NOC sample still reprojects onto its pixel and the
+    heatmap peaks sit at the projected centres."""
+    import torch
+    from monojsg.datasets import LoaderConfig, TargetBuilder, build_loader
+
+    from monojsg.geometry import gravity_centre
+    from monojsg.schema import ShardReader
+
+    root, _ = v2_root
+    out = tmp_path / "shards"
+    preprocess_waymo(root, out, "training", frame_stride=2, progress=False)
+    # the fixture's 480×320 frames are a quarter of real 1920×1280 ones: allow the 2× upscale to 960×640
+    cfg = LoaderConfig.waymo(allow_upscale=True)
+    reader = ShardReader(out)
+    builder = TargetBuilder(cfg)
+    for i in range(len(reader)):
+        rec = reader[i]
+        for flip in (False, True):
+            view = builder.augment(rec, flip=flip)
+            assert view.image.shape[:2] == tuple(cfg.input_size)
+            o, j = view.objects, view.noc_obj_index
+            uv, _ = project(noc_to_camera(view.noc_xyz, o.location[j], o.dims_hwl[j], o.rotation_y[j]), view.P2)
+            assert np.abs(uv - view.noc_uv).max() < 0.5
+            s = builder.targets(view)
+            k = int(s["num_objects"])
+            b3 = s["boxes3d"][:k].double().numpy()
+            uv_c, _ = project(gravity_centre(b3[:, :3], b3[:, 3:6]), s["P2"].double().numpy())
+            np.testing.assert_allclose(uv_c, s["center_3d"][:k].numpy(), atol=1e-2)
+            hm = s["heatmap"].numpy()
+            w_out = hm.shape[-1]
+            for kk in range(k):
+                y, x = divmod(int(s["indices"][kk]), w_out)
+                assert hm[int(s["cls_ids"][kk]), y, x] == 1.0
+    loader = build_loader(out, cfg, batch_size=2, num_workers=2, seed=0, drop_last=False)
+    seen = []
+    for batch in loader:
+        assert batch["image"].shape[1:] == (3, *cfg.input_size) and batch["image"].dtype == torch.float32
+        seen += list(batch["frame_id"])
+    assert sorted(seen) == sorted(reader.frame_ids)
