@@ -13,7 +13,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from monojsg.geometry import boxes2d_from_points, noc_to_camera, project, project_box_corners, rotation_y, ry_to_alpha
+from monojsg.geometry import (
+    KITTI_CLASS_MEAN_HWL,
+    boxes2d_from_points,
+    noc_to_camera,
+    project,
+    project_box_corners,
+    rotation_y,
+    ry_to_alpha,
+)
 from monojsg.schema import FrameRecord, Manifest, ShardEntry, mask_to_rle, write_shard
 
 #: A KITTI-like P2 (the calibration of KITTI training frame 000000, rounded).
@@ -21,7 +29,7 @@ KITTI_LIKE_P2 = np.array(
     [[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]]
 )
 
-_DIMS = {"Car": (1.52, 1.63, 3.88), "Pedestrian": (1.76, 0.66, 0.84), "Cyclist": (1.74, 0.60, 1.76), "Van": (2.2, 1.9, 5.0)}
+_DIMS = KITTI_CLASS_MEAN_HWL
 
 
 def scaled_p2(width: int, height: int) -> np.ndarray:

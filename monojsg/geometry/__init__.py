@@ -66,6 +66,7 @@ from .flip import (
     flip_yaw,
 )
 from .kitti import (
+    KITTI_CLASS_MEAN_HWL,
     KITTI_CLASSES,
     KittiObjects,
     format_kitti_lines,

@@ -24,6 +24,21 @@ from .flip import flip_boxes2d, flip_boxes3d
 #: The classes of the KITTI object benchmark's label files (devkit ``readme.txt``).
 KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 
+#: Mean box dimensions ``(h, w, l)`` in metres per KITTI class, over the KITTI object training labels:
+#: Car / Pedestrian / Cyclist are MonoDLE's ``cls_mean_size`` (KITTI train split, to 8 decimals); the
+#: other classes are KITTI training-set means, rounded. The one table of class sizes: the detector's
+#: dimension prior, the synthetic scenes and the test fixtures all read it.
+KITTI_CLASS_MEAN_HWL: dict[str, tuple[float, float, float]] = {
+    "Car": (1.52563191, 1.62856740, 3.88311640),
+    "Pedestrian": (1.76255119, 0.66068622, 0.84422524),
+    "Cyclist": (1.73698127, 0.59706367, 1.76282397),
+    "Van": (2.18, 1.90, 5.07),
+    "Person_sitting": (1.27, 0.59, 0.80),
+    "Truck": (3.25, 2.59, 10.1),
+    "Tram": (3.53, 2.54, 16.1),
+    "Misc": (1.91, 1.51, 3.58),
+}
+
 
 @dataclass
 class KittiObjects:

@@ -9,16 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from monojsg.geometry import KITTI_CLASS_MEAN_HWL
+
 #: Detected classes, in heatmap-channel order (the batch contract's C = 3).
 DEFAULT_CLASSES: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
 
-#: Class-mean dimensions ``(h, w, l)`` in metres: the KITTI train-set means used by the official
-#: MonoJSG head (``CenterNet3DHead`` defaults, reordered from its ``(l, h, w)``).
-DEFAULT_CLASS_MEAN_DIMS: dict[str, tuple[float, float, float]] = {
-    "Car": (1.5261, 1.6286, 3.8840),
-    "Pedestrian": (1.7606, 0.6602, 0.8423),
-    "Cyclist": (1.7372, 0.5968, 1.7635),
-}
+#: Class-mean dimensions ``(h, w, l)`` in metres, the prior of the dims head: the project's one table
+#: (:data:`monojsg.geometry.KITTI_CLASS_MEAN_HWL`, KITTI train-set means as in MonoDLE).
+DEFAULT_CLASS_MEAN_DIMS: dict[str, tuple[float, float, float]] = {c: KITTI_CLASS_MEAN_HWL[c] for c in DEFAULT_CLASSES}
 
 
 @dataclass

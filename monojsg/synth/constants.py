@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from monojsg.geometry import KITTI_CLASS_MEAN_HWL
+
 # --- calibration: KITTI object benchmark, training/calib/000001.txt (recording 2011_09_26, 1242×375) ----
 
 #: Image size (width, height) of the frames that carry this calibration (training/image_2/000001.png).
@@ -81,14 +83,8 @@ LIDAR_DROPOUT_GLASS = 0.5
 
 # --- object statistics ------------------------------------------------------------------------------------
 
-#: Mean (h, w, l) per class in metres. Car / Pedestrian / Cyclist: the KITTI training-set means used by
-#: MonoDLE (``cls_mean_size``); Van: the KITTI training-set mean (rounded).
-CLASS_MEAN_HWL = {
-    "Car": (1.52563191, 1.62856740, 3.88311640),
-    "Van": (2.18, 1.90, 5.07),
-    "Pedestrian": (1.76255119, 0.66068622, 0.84422524),
-    "Cyclist": (1.73698127, 0.59706367, 1.76282397),
-}
+#: Mean (h, w, l) per class in metres: the project's one table (:data:`monojsg.geometry.KITTI_CLASS_MEAN_HWL`).
+CLASS_MEAN_HWL = {c: KITTI_CLASS_MEAN_HWL[c] for c in ("Car", "Van", "Pedestrian", "Cyclist")}
 #: Standard deviation of (h, w, l) per class (m), approximate KITTI training-set spread (rounded).
 CLASS_STD_HWL = {
     "Car": (0.14, 0.10, 0.43),
