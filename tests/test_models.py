@@ -255,3 +255,53 @@ def test_heading_loss_dense_covers_every_visible_cell(dense):
             heading[i, int(batch["heading_bin"][i, k]), y, x] = 20.0
     ce, res = model._heading_loss(heading, batch)
     assert ce.item() < 1e-6 and res.item() < 1e-6
+
+
+def test_heading_roi_head_trains_and_decodes():
+    cfg = small_cfg()
+    cfg.heads.heading_roi = True
+    model = build_model(cfg)
+    assert not hasattr(model.heads, "heading") and hasattr(model.heads, "heading_roi")
+    batch = make_fake_batch(2, 64, 128, seed=4, objects_per_image=3)
+    out = model(batch)
+    assert "heading" not in out
+    total, terms = model.loss(out, batch)
+    assert terms["heading_cls"].item() == pytest.approx(math.log(12), abs=0.3)
+    total.backward()
+    g = [p.grad for p in model.heads.heading_roi.parameters()]
+    assert all(x is not None for x in g) and sum(x.abs().sum() for x in g) > 0
+    # decoding takes the heading from crops of the decoded 2D boxes: the alpha of each detection is the
+    # head's own output for that box
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+        dec = model.decode(out, batch, k=5)
+        bidx = torch.arange(2).repeat_interleave(5)
+        logits = model.heads.heading_roi(batch["image"], dec["box2d"].reshape(10, 4), bidx).reshape(2, 5, 24)
+    from monojsg.geometry import decode_heading
+
+    hb = logits[..., :12].argmax(-1)
+    alpha = decode_heading(hb.float(), logits[..., 12:].gather(-1, hb[..., None])[..., 0], 12)
+    assert torch.allclose(dec["alpha"], alpha, atol=1e-5)
+    dets = model.predict(batch)
+    assert len(dets) == 2
+
+
+def test_heading_roi_head_learns_a_fixed_batch():
+    from monojsg.models.heading_roi import RoiHeadingHead
+
+    torch.manual_seed(0)
+    head = RoiHeadingHead(12, (16, 32))
+    image = torch.randn(2, 3, 64, 128)
+    boxes = torch.tensor([[4.0, 4, 40, 30], [50, 10, 120, 60], [10, 30, 60, 62], [70, 2, 100, 20]])
+    bidx = torch.tensor([0, 0, 1, 1])
+    target = torch.tensor([1, 5, 7, 11])
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss = torch.nn.functional.cross_entropy(head(image, boxes, bidx)[:, :12], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    head.eval()
+    assert (head(image, boxes, bidx)[:, :12].argmax(1) == target).all()
+    assert head(image, boxes[:0], bidx[:0]).shape == (0, 24)

@@ -4,6 +4,7 @@ _base_: kitti.yaml
 model:
   heads:
     head_conv: 64
+    heading_roi: true         # heading from 2D-box crops: the centre head does not learn from scratch here (docs/training.md)
   decode:
     max_detections: 30
 data:

@@ -41,6 +41,12 @@ class HeadConfig:
     #: CenterNet's heatmap bias initialisation −log((1 − π)/π) with π = 0.1 (Zhou et al. 2019).
     heatmap_bias: float = -2.19
     num_heading_bins: int = 12  # MonoDLE
+    #: predict the heading from a crop of each 2D box (Deep3DBox-style :class:`RoiHeadingHead`) instead
+    #: of at the centre cell; the synthetic configs switch it on (docs/training.md).
+    heading_roi: bool = False
+    heading_roi_size: tuple[int, int] = (32, 64)  # crop (H, W), input pixels resampled
+    #: training: relative noise on the GT 2D boxes the crops are taken from (decoded boxes are not exact)
+    heading_roi_jitter: float = 0.05
     #: NOC head outputs 3 NOC channels + 1 log-scale of the reprojection error (uncertainty-weighted loss).
     noc_uncertainty: bool = True
 

@@ -12,6 +12,8 @@ Two steps, so that the refinement (stage 2) can replace the depth in between:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -48,12 +50,21 @@ def heatmap_peaks(heat: Tensor, k: int, pool_size: int = 3) -> tuple[Tensor, Ten
     return scores, flat // (h * w), flat % (h * w)
 
 
-def decode_proposals(outputs: dict[str, Tensor], batch: dict, cfg: ModelConfig, k: int | None = None) -> dict[str, Tensor]:
+def decode_proposals(
+    outputs: dict[str, Tensor],
+    batch: dict,
+    cfg: ModelConfig,
+    k: int | None = None,
+    heading_fn: Callable[[Tensor], Tensor] | None = None,
+) -> dict[str, Tensor]:
     """Peaks → 3D proposals in the **input** camera frame (no threshold applied).
 
     Args:
         outputs: the detector's ``forward`` dict. batch: needs ``P2`` ``[B, 3, 4]`` and ``image``.
         k: number of peaks per image (default ``cfg.decode.max_detections``).
+        heading_fn: ``box2d [B, k, 4] -> heading [B, k, 2·bins]`` when the heading comes from the
+            decoded 2D boxes (:class:`~monojsg.models.heading_roi.RoiHeadingHead`) instead of
+            ``outputs["heading"]`` at the peaks.
     Returns:
         dict of tensors (all ``[B, k, ...]``): ``score`` (heatmap × optional depth confidence),
         ``heat_score``, ``cls`` (int64), ``indices``, ``center_3d`` (input px, ``[.., 2]``),
@@ -78,7 +89,11 @@ def decode_proposals(outputs: dict[str, Tensor], batch: dict, cfg: ModelConfig, 
     log_sigma = at("log_sigma_z")[..., 0]
     mean_dims = torch.as_tensor(cfg.mean_dims_table(), dtype=depth.dtype, device=depth.device)
     dims = mean_dims[cls] * torch.exp(at("dims"))
-    heading = at("heading")
+    off2 = at("offset_2d")
+    size = at("size_2d").clamp(min=0) * down
+    c2 = torch.stack([xs + off2[..., 0], ys + off2[..., 1]], -1) * down
+    box2d = torch.cat([c2 - size / 2, c2 + size / 2], -1)
+    heading = at("heading") if heading_fn is None else heading_fn(box2d).float()
     nb = heading.shape[-1] // 2
     hbin = heading[..., :nb].argmax(-1)
     hres = heading[..., nb:].gather(-1, hbin.unsqueeze(-1))[..., 0]
@@ -87,10 +102,6 @@ def decode_proposals(outputs: dict[str, Tensor], batch: dict, cfg: ModelConfig, 
     centre = unproject(center_3d, depth, P2)
     ry = alpha_to_ry(alpha, centre[..., 0], centre[..., 2])
     location = bottom_centre(centre, dims)
-    off2 = at("offset_2d")
-    size = at("size_2d").clamp(min=0) * down
-    c2 = torch.stack([xs + off2[..., 0], ys + off2[..., 1]], -1) * down
-    box2d = torch.cat([c2 - size / 2, c2 + size / 2], -1)
     score = heat_score * torch.exp(-torch.exp(log_sigma)) if cfg.decode.depth_confidence else heat_score
     return {
         "score": score,

@@ -65,9 +65,10 @@ class CenterNet3D(nn.Module):
             "depth": torch.exp(-raw["depth"].clamp(*_DEPTH_LOGIT_RANGE)),
             "log_sigma_z": raw["depth_logstd"].clamp(lo, hi),
             "dims": raw["dims"],
-            "heading": raw["heading"],
             "noc": raw["noc"][:, :3],
         }
+        if "heading" in raw:
+            out["heading"] = raw["heading"]
         if self.cfg.heads.noc_uncertainty:
             out["noc_log_scale"] = raw["noc"][:, 3:4]
         return out
@@ -95,7 +96,10 @@ class CenterNet3D(nn.Module):
         mean = self.mean_dims[cls]  # [B, K, 3]
         dims_target = torch.log(batch["dims"].float().clamp(min=1e-3) / mean)
         terms["dims"] = masked_mean((at("dims") - dims_target).abs(), m)
-        terms["heading_cls"], terms["heading_res"] = self._heading_loss(outputs["heading"].float(), batch)
+        if self.cfg.heads.heading_roi:
+            terms["heading_cls"], terms["heading_res"] = self._heading_roi_loss(batch)
+        else:
+            terms["heading_cls"], terms["heading_res"] = self._heading_loss(outputs["heading"].float(), batch)
         noc_lidar, noc_reproj = noc_losses(
             outputs["noc"].float(),
             outputs["noc_log_scale"].float() if "noc_log_scale" in outputs else None,
@@ -142,11 +146,42 @@ class CenterNet3D(nn.Module):
         res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
         return ce, (res - tres).abs().mean()
 
+    def _heading_roi_loss(self, batch: dict) -> tuple[Tensor, Tensor]:
+        """The multi-bin loss of :class:`RoiHeadingHead` on crops of the GT 2D boxes (jittered in training)."""
+        mask = batch["mask"].bool()
+        bi, ki = torch.nonzero(mask, as_tuple=True)
+        boxes = batch["boxes2d"].float()[bi, ki]
+        if self.training and self.cfg.heads.heading_roi_jitter > 0 and boxes.shape[0]:
+            wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0).repeat(1, 2)
+            boxes = boxes + (torch.rand_like(boxes) * 2 - 1) * self.cfg.heads.heading_roi_jitter * wh
+        logits = self.heads.heading_roi(batch["image"], boxes, bi)
+        if logits.shape[0] == 0:
+            zero = sum(p.sum() for p in self.heads.heading_roi.parameters()) * 0.0
+            return zero, zero
+        nb = logits.shape[1] // 2
+        tbin = batch["heading_bin"][bi, ki].clamp(0, nb - 1)
+        ce = torch.nn.functional.cross_entropy(logits[:, :nb], tbin)
+        res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
+        return ce, (res - batch["heading_res"].float()[bi, ki]).abs().mean()
+
     # ------------------------------------------------------------------ inference
+    def decode(self, outputs: dict[str, Tensor], batch: dict, k: int | None = None) -> dict[str, Tensor]:
+        """:func:`~monojsg.models.decode.decode_proposals` with this model's heading source."""
+        heading_fn = None
+        if self.cfg.heads.heading_roi:
+            image = batch["image"]
+
+            def heading_fn(box2d: Tensor) -> Tensor:
+                b, kk = box2d.shape[:2]
+                bidx = torch.arange(b, device=box2d.device).repeat_interleave(kk)
+                return self.heads.heading_roi(image, box2d.reshape(b * kk, 4), bidx).reshape(b, kk, -1)
+
+        return decode_proposals(outputs, batch, self.cfg, k=k, heading_fn=heading_fn)
+
     @torch.no_grad()
     def predict(self, batch: dict, outputs: dict[str, Tensor] | None = None) -> list[KittiObjects]:
         """Per-image detections in the **original** image coordinates (see :mod:`monojsg.models.decode`)."""
         if outputs is None:
             outputs = self.forward(batch)
-        proposals = decode_proposals(outputs, batch, self.cfg)
+        proposals = self.decode(outputs, batch)
         return proposals_to_kitti(proposals, batch, self.cfg.classes, self.cfg.decode.score_threshold)

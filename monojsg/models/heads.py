@@ -13,7 +13,8 @@ offset_2d     2           2D box centre − integer peak, stride-4 units
 depth         1           z = 1/sigmoid(x) − 1 (CenterNet inverse sigmoid)
 depth_logstd  1           log σ_z of the Laplacian depth likelihood
 dims          3           log(dims / class mean), (h, w, l)
-heading       2·bins      bin logits then in-bin residuals (MonoDLE, 12 bins over alpha)
+heading       2·bins      bin logits then in-bin residuals (MonoDLE, 12 bins over alpha); with
+                          ``heading_roi`` a :class:`RoiHeadingHead` on 2D-box crops instead
 noc           3 (+1)      NOC (x along length, y along height, z along width) (+ log-scale of
                           the reprojection error when ``noc_uncertainty``)
 ============  ==========  =============================================================
@@ -24,6 +25,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from .config import HeadConfig
+from .heading_roi import RoiHeadingHead
 
 
 def _head(in_ch: int, mid: int, out_ch: int, bias: float = 0.0, out_std: float = 0.001) -> nn.Sequential:
@@ -54,9 +56,14 @@ class CenterNetHeads(nn.Module):
         self.depth = _head(in_channels, mid, 1, bias=-3.0)
         self.depth_logstd = _head(in_channels, mid, 1)
         self.dims = _head(in_channels, mid, 3)
-        self.heading = _head(in_channels, mid, 2 * cfg.num_heading_bins)
+        if cfg.heading_roi:  # heading from 2D-box crops of the image (called by the detector, not here)
+            self.heading_roi = RoiHeadingHead(cfg.num_heading_bins, cfg.heading_roi_size)
+        else:
+            self.heading = _head(in_channels, mid, 2 * cfg.num_heading_bins)
         self.noc = _head(in_channels, mid, 4 if cfg.noc_uncertainty else 3)
         self.names = ["heatmap", "offset_3d", "size_2d", "offset_2d", "depth", "depth_logstd", "dims", "heading", "noc"]
+        if cfg.heading_roi:
+            self.names.remove("heading")
 
     def forward(self, features: Tensor) -> dict[str, Tensor]:
         return {name: getattr(self, name)(features) for name in self.names}

@@ -22,7 +22,7 @@ from monojsg.geometry import KittiObjects, alpha_to_ry, bottom_centre, unproject
 
 from .config import ModelConfig
 from .cost_volume import Proposals, depth_step
-from .decode import decode_proposals, proposals_to_kitti
+from .decode import proposals_to_kitti
 from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss
 from .refine import DepthRefiner
@@ -47,7 +47,7 @@ class MonoJSG(CenterNet3D):
         """Top-K decoded detections (input frame), as the decode dict and flattened :class:`Proposals`."""
         rc = self.cfg.refine
         k = max(self.cfg.decode.max_detections, rc.top_k)
-        dec = decode_proposals(out, batch, self.cfg, k=k)
+        dec = self.decode(out, batch, k=k)
         kk = min(rc.top_k, dec["score"].shape[1])
         B = dec["score"].shape[0]
         bidx = torch.arange(B, device=dec["score"].device)[:, None].expand(B, kk)
@@ -176,7 +176,7 @@ class MonoJSG(CenterNet3D):
         if outputs is None:
             outputs = self.forward(batch)
         k = max(self.cfg.decode.max_detections, self.cfg.refine.top_k)
-        dec = decode_proposals(outputs, batch, self.cfg, k=k)
+        dec = self.decode(outputs, batch, k=k)
         if refine:
             det = outputs["refine_is_detection"]
             slots = outputs["refine_slot"]

@@ -48,7 +48,6 @@ def measure(
 ) -> dict[str, Any]:
     """Median ms of the detector alone and of the refinement for each K (same model, same input)."""
     from .config import ModelConfig, RefineConfig
-    from .decode import decode_proposals
     from .monojsg_model import MonoJSG
 
     dev = torch.device(device)
@@ -64,7 +63,7 @@ def measure(
             _sync(dev)
             t0 = time.perf_counter()
             out = super(MonoJSG, model).forward(batch)
-            decode_proposals(out, batch, cfg)
+            model.decode(out, batch)
             _sync(dev)
             t1 = time.perf_counter()
             if it > 0:
