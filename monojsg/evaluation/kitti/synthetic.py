@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 
 from monojsg.geometry import (
-    KITTI_CLASS_MEAN_HWL,
     KittiObjects,
     boxes2d_from_points,
     project_box_corners,
@@ -27,7 +26,18 @@ KITTI_IMAGE_WH = (1242, 375)
 #: Class mix and mean dimensions (h, w, l) close to the KITTI training labels.
 _CLASSES = ("Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck", "Tram", "Misc", "DontCare")
 _CLASS_P = np.array([0.52, 0.13, 0.06, 0.06, 0.01, 0.03, 0.01, 0.03, 0.15])
-_DIMS = KITTI_CLASS_MEAN_HWL
+#: Frozen fixture values (close to the KITTI means, :data:`monojsg.geometry.KITTI_CLASS_MEAN_HWL`): the
+#: devkit-port report pinned in ``tests/test_eval_kitti_devkit.py`` was computed on files drawn with them.
+_DIMS = {
+    "Car": (1.53, 1.63, 3.88),
+    "Pedestrian": (1.76, 0.66, 0.84),
+    "Cyclist": (1.74, 0.60, 1.76),
+    "Van": (2.21, 1.90, 5.08),
+    "Person_sitting": (1.27, 0.59, 0.80),
+    "Truck": (3.25, 2.59, 10.1),
+    "Tram": (3.53, 2.54, 16.1),
+    "Misc": (1.91, 1.51, 3.58),
+}
 
 
 def _objects(rows: list[tuple]) -> KittiObjects:
