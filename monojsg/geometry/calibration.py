@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataFormatError
+from .errors import DataFormatError, read_text_file
 
 _SIZES = {"P0": 12, "P1": 12, "P2": 12, "P3": 12, "R0_rect": 9, "Tr_velo_to_cam": 12, "Tr_imu_to_velo": 12}
 _ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo"}
@@ -102,11 +102,5 @@ def parse_kitti_calib_text(text: str, path: str | Path | None = None, *, require
 
 def read_kitti_calib(path: str | Path, *, require_lidar: bool = False) -> KittiCalibration:
     """Read and parse ``path``; a missing or undecodable file raises :class:`DataFormatError`."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise DataFormatError(p, "calibration file not found") from None
-    except UnicodeDecodeError:
-        raise DataFormatError(p, "calibration file is not text") from None
+    p, text = read_text_file(path, "calibration")
     return parse_kitti_calib_text(text, p, require_lidar=require_lidar)

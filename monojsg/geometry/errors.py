@@ -21,3 +21,15 @@ class DataFormatError(ValueError):
         if line is not None:
             where = f"{where}:{line}"
         super().__init__(f"{where}: {message}")
+
+
+def read_text_file(path: str | Path, what: str) -> tuple[Path, str]:
+    """``(Path, text)`` of a text input file; a missing or undecodable file raises
+    :class:`DataFormatError` (``"<what> file not found"`` / ``"<what> file is not text"``)."""
+    p = Path(path)
+    try:
+        return p, p.read_text()
+    except FileNotFoundError:
+        raise DataFormatError(p, f"{what} file not found") from None
+    except UnicodeDecodeError:
+        raise DataFormatError(p, f"{what} file is not text") from None

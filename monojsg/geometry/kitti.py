@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .boxes import box_corners
-from .errors import DataFormatError
+from .errors import DataFormatError, read_text_file
 from .flip import flip_boxes2d, flip_boxes3d
 
 #: The classes of the KITTI object benchmark's label files (devkit ``readme.txt``).
@@ -165,13 +165,7 @@ def _is_float(v: str) -> bool:
 
 def read_kitti_label(path: str | Path, *, with_score: bool | None = False) -> KittiObjects:
     """Read a ``label_2`` (or, with ``with_score=True``, a result) file."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise DataFormatError(p, "label file not found") from None
-    except UnicodeDecodeError:
-        raise DataFormatError(p, "label file is not text") from None
+    p, text = read_text_file(path, "label")
     return parse_kitti_label_lines(text.splitlines(), p, with_score=with_score)
 
 
@@ -216,13 +210,7 @@ def read_split_file(path: str | Path) -> list[str]:
     A trailing ``.txt`` is dropped (lists of result files work too); a line with more than one
     token raises :class:`DataFormatError` naming the file and line.
     """
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise DataFormatError(p, "split file not found") from None
-    except UnicodeDecodeError:
-        raise DataFormatError(p, "split file is not text") from None
+    p, text = read_text_file(path, "split")
     ids = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
         tok = raw.strip()
