@@ -11,7 +11,7 @@ from .config import ModelConfig
 from .decode import decode_proposals, proposals_to_kitti
 from .dla import DLASeg, load_pretrained_dla
 from .heads import CenterNetHeads
-from .losses import focal_loss, gather_at, laplacian_depth_loss, masked_mean, noc_losses, object_cells
+from .losses import focal_loss, gather_at, laplacian_depth_loss, masked_mean, multibin_loss, noc_losses, object_cells
 
 #: Parameter-name prefixes of the stage-1 detector (``model.freeze_detector`` freezes these).
 DETECTOR_PREFIXES: tuple[str, ...] = ("backbone.", "heads.")
@@ -123,9 +123,7 @@ class CenterNet3D(nn.Module):
         ``heading_res`` (alpha of the box centre) wherever the cell lies on the object.
         """
         mask = batch["mask"].bool()
-        nb = heading_map.shape[1] // 2
-        hbin = batch["heading_bin"].clamp(0, nb - 1)
-        hres = batch["heading_res"].float()
+        hbin, hres = batch["heading_bin"], batch["heading_res"]
         logits = gather_at(heading_map, batch["indices"])[mask]  # [N, 2·nb]
         tbin, tres = hbin[mask], hres[mask]
         if self.cfg.loss.heading_dense and "fg_obj" in batch:
@@ -142,9 +140,7 @@ class CenterNet3D(nn.Module):
         if logits.shape[0] == 0:
             zero = heading_map.sum() * 0.0
             return zero, zero
-        ce = torch.nn.functional.cross_entropy(logits[:, :nb], tbin)
-        res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
-        return ce, (res - tres).abs().mean()
+        return multibin_loss(logits, tbin, tres)
 
     def _heading_roi_loss(self, batch: dict) -> tuple[Tensor, Tensor]:
         """The multi-bin loss of :class:`RoiHeadingHead` on crops of the GT 2D boxes (jittered in training)."""
@@ -158,11 +154,7 @@ class CenterNet3D(nn.Module):
         if logits.shape[0] == 0:
             zero = sum(p.sum() for p in self.heads.heading_roi.parameters()) * 0.0
             return zero, zero
-        nb = logits.shape[1] // 2
-        tbin = batch["heading_bin"][bi, ki].clamp(0, nb - 1)
-        ce = torch.nn.functional.cross_entropy(logits[:, :nb], tbin)
-        res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
-        return ce, (res - batch["heading_res"].float()[bi, ki]).abs().mean()
+        return multibin_loss(logits, batch["heading_bin"][bi, ki], batch["heading_res"][bi, ki])
 
     # ------------------------------------------------------------------ inference
     def decode(self, outputs: dict[str, Tensor], batch: dict, k: int | None = None) -> dict[str, Tensor]:

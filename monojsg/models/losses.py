@@ -51,11 +51,29 @@ def object_cells(obj_map: Tensor, mask: Tensor, size: tuple[int, int] | None = N
         ys = ((torch.arange(hs, device=obj_map.device) + 0.5) * h / hs).long().clamp(max=h - 1)
         xs = ((torch.arange(ws, device=obj_map.device) + 0.5) * w / ws).long().clamp(max=w - 1)
         obj_map = obj_map[:, ys][:, :, xs]
-    k = mask.shape[1]
+    bi, yi, xi = torch.nonzero(valid_object_map(obj_map, mask), as_tuple=True)
+    return bi, yi, xi, obj_map[bi, yi, xi].long().clamp(max=mask.shape[1] - 1)
+
+
+def valid_object_map(obj_map: Tensor, mask: Tensor) -> Tensor:
+    """``Tensor[B, h, w]`` bool: the cell's object slot (``obj_map``, −1 none) is a valid slot of ``mask [B, K]``."""
+    b, k = mask.shape
     safe = obj_map.long().clamp(0, k - 1)
-    ok = (obj_map >= 0) & mask.bool().gather(1, safe.reshape(b, -1)).reshape(obj_map.shape)
-    bi, yi, xi = torch.nonzero(ok, as_tuple=True)
-    return bi, yi, xi, safe[bi, yi, xi]
+    return (obj_map >= 0) & mask.bool().gather(1, safe.reshape(b, -1)).reshape(obj_map.shape)
+
+
+def multibin_loss(logits: Tensor, bins: Tensor, residuals: Tensor) -> tuple[Tensor, Tensor]:
+    """MonoDLE multi-bin heading loss over ``N`` samples: ``(cross-entropy, L1 on the GT bin's residual)``.
+
+    Args:
+        logits: ``Tensor[N, 2·nb]`` (bin logits, then in-bin residuals). bins: ``Tensor[N]`` GT bin
+            (clamped to ``[0, nb)``). residuals: ``Tensor[N]`` GT in-bin residual.
+    """
+    nb = logits.shape[1] // 2
+    tbin = bins.long().clamp(0, nb - 1)
+    ce = F.cross_entropy(logits[:, :nb], tbin)
+    res = logits[:, nb:].gather(1, tbin.unsqueeze(1))[:, 0]
+    return ce, (res - residuals.float()).abs().mean()
 
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
@@ -130,20 +148,13 @@ def noc_losses(
         noc = F.interpolate(noc, size=(hn, wn), mode="bilinear", align_corners=False)
         if noc_log_scale is not None:
             noc_log_scale = F.interpolate(noc_log_scale, size=(hn, wn), mode="bilinear", align_corners=False)
-    b = noc.shape[0]
     valid_obj = batch["mask"].bool()  # [B, K]
-    k = valid_obj.shape[1]
-
-    def obj_ok(obj: Tensor) -> Tensor:
-        safe = obj.clamp(0, k - 1)
-        return (obj >= 0) & valid_obj.gather(1, safe.reshape(b, -1)).reshape(obj.shape)
-
-    lidar = (batch["noc_mask"][:, 0] > 0) & obj_ok(batch["noc_obj"])  # [B, h, w]
+    lidar = (batch["noc_mask"][:, 0] > 0) & valid_object_map(batch["noc_obj"], valid_obj)  # [B, h, w]
     l1 = (noc - target).abs().mean(1)  # [B, h, w]
     loss_lidar = masked_mean(l1, lidar)
 
     fg = batch["fg_obj"]
-    reproj = (batch["noc_mask"][:, 0] <= 0) & obj_ok(fg)
+    reproj = (batch["noc_mask"][:, 0] <= 0) & valid_object_map(fg, valid_obj)
     bi, yi, xi = torch.nonzero(reproj, as_tuple=True)
     if bi.numel() == 0:
         zero = noc.sum() * 0.0 + (noc_log_scale.sum() * 0.0 if noc_log_scale is not None else 0.0)
