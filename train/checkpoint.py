@@ -122,6 +122,33 @@ def load_model_weights(model: nn.Module, state: dict[str, torch.Tensor], source:
     }
 
 
+def checkpoint_config(ckpt: dict[str, Any], source: str, overrides: list[str] | None = None):
+    """The resolved :class:`~monojsg.train.config.ExperimentConfig` stored in ``ckpt`` plus ``--set`` overrides.
+
+    Validated by the trainer's own loader (the same checks as a YAML file); ``model.init_from`` is
+    cleared (the weights come from the checkpoint). Raises :class:`CheckpointError` naming ``source``.
+    """
+    import tempfile
+
+    import yaml
+
+    from .config import ConfigError, load_config, to_dict
+
+    if "config" not in ckpt:
+        raise CheckpointError(f"{source}: checkpoint holds no config")
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
+        yaml.safe_dump(to_dict(ckpt["config"]), fh)
+        cfg_path = fh.name
+    try:
+        cfg = load_config(cfg_path, overrides)
+    except ConfigError as exc:
+        raise CheckpointError(f"{source}: {exc}") from None
+    finally:
+        os.unlink(cfg_path)
+    cfg.model.init_from = None
+    return cfg
+
+
 def prune_checkpoints(work_dir: Path, keep: int) -> None:
     """Keep the ``keep`` newest ``iter_*.pt`` files."""
     files = sorted(work_dir.glob("iter_*.pt"))

@@ -33,6 +33,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("eval", "waymo"): "monojsg.cli.eval_waymo",
     ("viz", "noc"): "monojsg.cli.viz_noc",
     ("viz", "energy"): "monojsg.cli.viz_energy",
+    ("diagnose", "refine"): "monojsg.cli.diagnose_refine",
     ("bench", "preprocess"): "monojsg.cli.bench_preprocess",
     ("bench", "synth"): "monojsg.cli.bench_synth",
     ("bench", "loader"): "monojsg.cli.bench_loader",
@@ -47,6 +48,7 @@ GROUP_HELP = {
     "preprocess": "one-time jobs: turn a dataset into versioned Parquet shards",
     "eval": "evaluate results with the official protocols",
     "viz": "sanity pictures of targets and predictions",
+    "diagnose": "what limits a trained model, measured from its own inputs",
     "bench": "benchmarks of the data path, the model and the evaluators",
 }
 

@@ -52,13 +52,11 @@ def run(args: argparse.Namespace) -> int:
     import json
     import os
     import sys
-    import tempfile
     import time
     from pathlib import Path
 
     import numpy as np
     import torch
-    import yaml
     from tqdm import tqdm
 
     from monojsg.datasets.config import LoaderConfig
@@ -66,36 +64,22 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.geometry import write_kitti_label
     from monojsg.models import build_model
     from monojsg.schema import ShardError
-    from monojsg.train.checkpoint import CheckpointError, load_checkpoint, load_model_weights
-    from monojsg.train.config import ConfigError, load_config, to_dict
+    from monojsg.train.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_model_weights
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     try:
         ckpt = load_checkpoint(args.checkpoint)
+        # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.
+        cfg = checkpoint_config(ckpt, args.checkpoint, args.overrides)
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if "config" not in ckpt:
-        print(f"error: {args.checkpoint}: checkpoint holds no config", file=sys.stderr)
-        return 2
-    # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
-        yaml.safe_dump(to_dict(ckpt["config"]), fh)
-        cfg_path = fh.name
-    try:
-        cfg = load_config(cfg_path, args.overrides)
-    except ConfigError as exc:
-        print(f"error: {args.checkpoint}: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        os.unlink(cfg_path)
     was_refined = cfg.model.refine.enabled
     if args.no_refine:
         cfg.model.refine.enabled = False
     refine = cfg.model.refine.enabled
-    cfg.model.init_from = None
     model = build_model(cfg.model)
     report = load_model_weights(model, ckpt["model"], args.checkpoint)
     if refine and any(k.startswith("refiner.") for k in report["missing"]):

@@ -35,6 +35,39 @@ REFINE_KEYS = (
 )
 
 
+def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: float = 0.0) -> tuple[Proposals, Tensor]:
+    """The first ``top_k`` decoded detections of each image (score > ``score_threshold``) as :class:`Proposals`.
+
+    Args:
+        dec: :meth:`CenterNet3D.decode` output (``Tensor[B, k, ...]`` per key, sorted by score).
+    Returns:
+        the proposals (N in all) and their slot ``b·k + j`` in the flattened decode output ``Tensor[N]``.
+    """
+    k = dec["score"].shape[1]
+    kk = min(top_k, k)
+    B = dec["score"].shape[0]
+    bidx = torch.arange(B, device=dec["score"].device)[:, None].expand(B, kk)
+    sel = (dec["score"][:, :kk] > score_threshold).reshape(-1)
+
+    def flat(name: str) -> Tensor:
+        v = dec[name][:, :kk]
+        return v.reshape(B * kk, *v.shape[2:])[sel]
+
+    props = Proposals(
+        batch_idx=bidx.reshape(-1)[sel],
+        box2d=flat("box2d"),
+        centre_uv=flat("center_3d"),
+        depth=flat("depth"),
+        sigma=torch.exp(flat("log_sigma_z")),
+        dims=flat("dims"),
+        ry=flat("rotation_y"),
+        cls=flat("cls"),
+        score=flat("score"),
+    )
+    slot = (bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B))[sel]
+    return props, slot
+
+
 class MonoJSG(CenterNet3D):
     """The full MonoJSG model (``build_model(cfg)`` with ``cfg.refine.enabled``)."""
 
@@ -48,27 +81,8 @@ class MonoJSG(CenterNet3D):
         rc = self.cfg.refine
         k = max(self.cfg.decode.max_detections, rc.top_k)
         dec = self.decode(out, batch, k=k)
-        kk = min(rc.top_k, dec["score"].shape[1])
-        B = dec["score"].shape[0]
-        bidx = torch.arange(B, device=dec["score"].device)[:, None].expand(B, kk)
-        sel = (dec["score"][:, :kk] > rc.score_threshold).reshape(-1)
-
-        def flat(name: str) -> Tensor:
-            v = dec[name][:, :kk]
-            return v.reshape(B * kk, *v.shape[2:])[sel]
-
-        props = Proposals(
-            batch_idx=bidx.reshape(-1)[sel],
-            box2d=flat("box2d"),
-            centre_uv=flat("center_3d"),
-            depth=flat("depth"),
-            sigma=torch.exp(flat("log_sigma_z")),
-            dims=flat("dims"),
-            ry=flat("rotation_y"),
-            cls=flat("cls"),
-            score=flat("score"),
-        )
-        dec["_refine_slot"] = (bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B))[sel]
+        props, slot = detection_proposals(dec, rc.top_k, rc.score_threshold)
+        dec["_refine_slot"] = slot
         return dec, props
 
     def _gt_proposals(self, out: dict[str, Tensor], batch: dict) -> Proposals:
