@@ -54,7 +54,7 @@ def _gt_proposals(batch: dict, depth_offset: float = 1.0, dims_scale: float = 1.
 def test_ceiling_is_exact_with_perfect_inputs_and_scales_with_the_dims():
     batch = make_fake_batch(batch_size=2, height=96, width=320, objects_per_image=3, seed=4, lidar_fraction=1.0)
     rep = CeilingReport(span_m=3.0, step_m=0.02)
-    assert rep.update(_gt_proposals(batch), batch["noc_map"], 4, batch, batch, 4) > 0
+    assert rep.update(_gt_proposals(batch), batch["noc_map"], 4, batch, 4) > 0
     s = rep.summary()
     assert s["prior_median_abs_err_m"] == pytest.approx(1.0, abs=1e-4)
     for name in CEILING_ROWS:  # every input is the truth: each row finds the GT depth
@@ -64,7 +64,7 @@ def test_ceiling_is_exact_with_perfect_inputs_and_scales_with_the_dims():
     # dims 10 % too large: the same pixels fit an object 10 % farther (exact scale equivariance)
     rep = CeilingReport(span_m=8.0, step_m=0.02)
     props = _gt_proposals(batch, depth_offset=0.0, dims_scale=1.1)
-    rep.update(props, batch["noc_map"], 4, batch, batch, 4)
+    rep.update(props, batch["noc_map"], 4, batch, 4)
     a = rep.arrays()
     rel = (a["pred. dims"] - a["target"]) / a["target"]
     assert abs(float(torch.tensor(rel).median()) - 0.1) < 0.01
@@ -77,7 +77,7 @@ def test_ceiling_without_matches():
     props = _gt_proposals(batch)
     props.box2d = props.box2d + 500.0  # nowhere near a GT
     rep = CeilingReport()
-    assert rep.update(props, batch["noc_map"], 4, batch, batch, 4) == 0
+    assert rep.update(props, batch["noc_map"], 4, batch, 4) == 0
     assert rep.summary()["matched"] == 0 and "no matched" in format_ceiling(rep.summary())
 
 

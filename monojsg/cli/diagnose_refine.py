@@ -69,9 +69,9 @@ def run(args: argparse.Namespace) -> int:
     load_model_weights(model, ckpt["model"], args.checkpoint)
     model.eval()
     try:
-        loader = dict(cfg.data.loader)
-        frames = ShardFrames(args.shards, LoaderConfig.from_dict(loader), augment=False)
-        gt_frames = ShardFrames(args.shards, LoaderConfig.from_dict({**loader, "noc_stride": args.noc_stride}), augment=False)
+        # the model reads only the image and calibration; the NOC targets come at --noc-stride
+        loader = LoaderConfig.from_dict({**dict(cfg.data.loader), "noc_stride": args.noc_stride})
+        frames = ShardFrames(args.shards, loader, augment=False)
         report = CeilingReport(args.span, args.step, iou_threshold=args.match_iou)
     except (ShardError, FileNotFoundError, ValueError) as exc:
         print(f"error: {args.shards}: {exc}", file=sys.stderr)
@@ -82,7 +82,6 @@ def run(args: argparse.Namespace) -> int:
         idx = range(start, min(start + args.batch_size, n))
         try:
             batch = collate([frames[i] for i in idx])
-            gt = collate([gt_frames[i] for i in idx])
         except ShardError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -91,9 +90,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         with torch.no_grad():
             out = model(batch)
-            dec = model.decode(out, batch, k=max(args.top_k, cfg.model.decode.max_detections))
-            props, _ = detection_proposals(dec, args.top_k)
-            report.update(props, out["noc"], cfg.model.down_ratio, batch, gt, args.noc_stride)
+            props, _ = detection_proposals(model.decode(out, batch, k=args.top_k), args.top_k)
+            report.update(props, out["noc"], cfg.model.down_ratio, batch, args.noc_stride)
         bar.update(len(idx))
     bar.close()
     summary = {"checkpoint": str(args.checkpoint), "shards": str(args.shards), "noc_stride": args.noc_stride,

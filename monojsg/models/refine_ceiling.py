@@ -33,7 +33,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from monojsg.geometry import wrap_angle
+
 from .cost_volume import Proposals, candidate_centres, project_noc_candidates
+from .losses import cell_centres
 from .refine_eval import DEFAULT_IOU_THRESHOLD, match_proposals
 from .roi import sample_points
 
@@ -79,9 +82,7 @@ def object_noc_points(
     pick = torch.floor(ar[None] * (count.clamp(min=m)[:, None].double() / m)).long()
     order = order.gather(1, pick)
     valid = ar[None] < count[:, None]
-    i, j = order // Wn, order % Wn
-    half = (stride - 1) / 2.0
-    uv = torch.stack([j * stride + half, i * stride + half], dim=-1).to(noc_map.dtype)
+    uv = cell_centres(Hn, Wn, stride, device=order.device, dtype=noc_map.dtype).reshape(-1, 2)[order]
     noc = noc_map[batch_idx].reshape(n, 3, -1).gather(2, order[:, None].expand(n, 3, m)).transpose(1, 2)
     return uv, noc, valid
 
@@ -103,10 +104,6 @@ def constraint_depth(
     w = valid[:, None].to(err.dtype)
     energy = (err * w).sum(-1) / w.sum(-1).clamp(min=1.0)
     return z_cand.gather(1, energy.argmin(dim=1, keepdim=True))[:, 0], energy
-
-
-def _angle_diff(a: Tensor, b: Tensor) -> Tensor:
-    return torch.remainder(a - b + np.pi, 2 * np.pi) - np.pi
 
 
 class CeilingReport:
@@ -131,20 +128,21 @@ class CeilingReport:
         self._rows.setdefault(key, []).append(v.detach().cpu().double().numpy())
 
     @torch.no_grad()
-    def update(self, props: Proposals, noc_pred: Tensor, noc_stride: int, batch: dict[str, Any], gt: dict[str, Tensor], gt_stride: int) -> int:
+    def update(self, props: Proposals, noc_pred: Tensor, noc_stride: int, batch: dict[str, Any], gt_stride: int) -> int:
         """Add one batch; returns how many proposals entered the report.
 
         Args:
-            props: detection proposals (input frame). noc_pred: ``Tensor[B, 3, h, w]`` predicted NOC map.
-            batch: the model's batch (GT ``boxes2d``, ``mask``, ``depth``, ``dims``, ``boxes3d``, ``center_3d``, ``P2``).
-            gt: ``noc_map``, ``noc_mask``, ``noc_obj`` of the same frames at stride ``gt_stride``.
+            props: detection proposals (input frame). noc_pred: ``Tensor[B, 3, h, w]`` predicted NOC map
+                at stride ``noc_stride``.
+            batch: the batch (GT ``boxes2d``, ``mask``, ``depth``, ``dims``, ``boxes3d``, ``center_3d``, ``P2``),
+                with its NOC targets ``noc_map``, ``noc_mask``, ``noc_obj`` at stride ``gt_stride``.
         """
         gi, _, matched = match_proposals(props.box2d, props.batch_idx, batch["boxes2d"], batch["mask"], self.iou_threshold)
         if not bool(matched.any()):
             return 0
         pr = props[matched]
         b, g = pr.batch_idx, gi[matched]
-        uv, noc_gt, valid = object_noc_points(gt["noc_map"].double(), gt["noc_mask"], gt["noc_obj"], b, g, gt_stride)
+        uv, noc_gt, valid = object_noc_points(batch["noc_map"].double(), batch["noc_mask"], batch["noc_obj"], b, g, gt_stride)
         keep = valid.sum(1) >= self.min_points
         self.skipped += int((~keep).sum())
         if not bool(keep.any()):
@@ -170,7 +168,7 @@ class CeilingReport:
         self._add("target", z_gt)
         self._add("points", valid.sum(1))
         self._add("dims_rel_err", (pred["dims"] / truth["dims"] - 1).abs())
-        self._add("yaw_abs_err", _angle_diff(pred["yaw"], truth["yaw"]).abs())
+        self._add("yaw_abs_err", wrap_angle(pred["yaw"] - truth["yaw"]).abs())
         self._add("centre_err_px", (pred["centre"] - truth["centre"]).norm(dim=1))
         w = valid.to(noc_gt.dtype)
         self._add("noc_l1", ((noc_pd - noc_gt).abs().mean(-1) * w).sum(1) / w.sum(1))
