@@ -35,3 +35,30 @@ def waymo_sample_root(shared_data: Path) -> Path:
     if not root.is_dir():
         pytest.skip(f"Waymo samples not found at {root}")
     return root
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3-compatible HTTP server (moto in server mode) on 127.0.0.1 for the whole session.
+
+    Yields a :class:`monojsg.testing.LocalS3Server`; use :func:`s3_env` to point pyarrow at it.
+    """
+    pytest.importorskip("moto", reason="moto[server] is in the dev extra")
+    from monojsg.testing import LocalS3Server
+
+    with LocalS3Server() as server:
+        yield server
+
+
+@pytest.fixture
+def s3_env(s3_server, monkeypatch):
+    """The endpoint and dummy credentials of :func:`s3_server` in the environment; a fresh bucket.
+
+    Returns ``(server, bucket_uri)``.
+    """
+    import uuid
+
+    for k, v in s3_server.env().items():
+        monkeypatch.setenv(k, v)
+    bucket = s3_server.create_bucket(f"t-{uuid.uuid4().hex[:12]}")
+    return s3_server, bucket

@@ -1,0 +1,378 @@
+"""Storage: local paths and object-store URIs (``s3://``, ``gs://``, …) through :mod:`pyarrow.fs`.
+
+Everything in monojsg that reads or writes a dataset tree, shards or a manifest goes through this
+module, so every command accepts a local path or a URI alike::
+
+    fs, path = resolve("s3://bucket/kitti/shards")        # (pyarrow FileSystem, fs-native path)
+    data = read_bytes(join("s3://bucket/kitti", "training/calib/000000.txt"))
+    write_bytes("s3://bucket/out/manifest.json", payload)  # one PUT: atomic on an object store
+
+Schemes:
+
+- a plain path or ``file://`` → :class:`pyarrow.fs.LocalFileSystem`;
+- ``s3://`` → :class:`pyarrow.fs.S3FileSystem`; ``gs://`` / ``gcs://`` → :class:`pyarrow.fs.GcsFileSystem`;
+- any other scheme fsspec knows (``memory://``, ``az://`` with adlfs, …) → fsspec through
+  :class:`pyarrow.fs.FSSpecHandler`.
+
+Credentials come from the standard environment (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``,
+``AWS_SESSION_TOKEN``, ``AWS_DEFAULT_REGION``/``AWS_REGION``, ``AWS_ENDPOINT_URL[_S3]`` for an
+S3-compatible server; ``GOOGLE_APPLICATION_CREDENTIALS`` …) or from ``storage_options`` (the CLI's
+``--storage-options``: JSON or ``key=value,key=value``), passed to the file-system constructor.
+For S3, ``endpoint_url`` is accepted as an alias of pyarrow's ``endpoint_override``.
+
+Atomicity. Local writes go to ``<name>.tmp``, are fsynced, renamed onto the final name, and the
+directory is fsynced, so a power cut never leaves a partial file under the final name. Object
+stores have no rename but a PUT is atomic: :func:`write_bytes` writes the final key directly and a
+reader never sees a partial object. Callers that stream (the shard writer) use
+:func:`open_output` on the final key for remote URIs and on a temporary name locally
+(:func:`is_local`), and commit a set of files by writing its manifest last.
+
+File systems are cached per process (keyed by scheme, bucket-free options), so workers that
+receive a URI string build one client each and reuse it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import pyarrow as pa
+import pyarrow.fs as pafs
+
+__all__ = [
+    "FileStat",
+    "StorageError",
+    "delete",
+    "exists",
+    "fsync_dir",
+    "is_local",
+    "join",
+    "list_files",
+    "local_path",
+    "makedirs",
+    "open_input",
+    "open_output",
+    "parse_storage_options",
+    "read_bytes",
+    "read_text",
+    "resolve",
+    "stat",
+    "write_bytes",
+    "write_text",
+]
+
+#: Schemes pyarrow serves natively (no fsspec needed).
+_S3_SCHEMES = ("s3",)
+_GCS_SCHEMES = ("gs", "gcs")
+#: ``storage_options`` aliases (fsspec / boto spelling → pyarrow's).
+_S3_ALIASES = {"endpoint_url": "endpoint_override", "key": "access_key", "secret": "secret_key", "token": "session_token"}
+
+
+class StorageError(OSError):
+    """A path or URI cannot be read or written; the message names it."""
+
+
+@dataclass(frozen=True)
+class FileStat:
+    """Size and modification time of one file (``mtime_ns`` 0 where a store reports none)."""
+
+    size: int
+    mtime_ns: int
+
+
+def _scheme(uri: str | os.PathLike[str]) -> str:
+    s = os.fspath(uri)
+    if "://" not in s:
+        return ""
+    return urlsplit(s).scheme.lower()
+
+
+def is_local(uri: str | os.PathLike[str]) -> bool:
+    """True for a plain path or a ``file://`` URI."""
+    return _scheme(uri) in ("", "file")
+
+
+def local_path(uri: str | os.PathLike[str]) -> Path:
+    """The local :class:`~pathlib.Path` of a plain path or ``file://`` URI (``StorageError`` otherwise)."""
+    s = os.fspath(uri)
+    scheme = _scheme(s)
+    if scheme == "":
+        return Path(s)
+    if scheme == "file":
+        return Path(urlsplit(s).path)
+    raise StorageError(f"{s}: not a local path")
+
+
+def join(base: str | os.PathLike[str], *parts: str) -> str:
+    """Join path components onto a local path or a URI with ``/`` (no normalisation of the base)."""
+    s = os.fspath(base)
+    if is_local(s) and _scheme(s) == "":
+        return os.fspath(Path(s).joinpath(*parts))
+    out = s.rstrip("/")
+    for p in parts:
+        p = os.fspath(p).strip("/")
+        if p:
+            out = f"{out}/{p}"
+    return out
+
+
+def parse_storage_options(text: str | dict[str, Any] | None) -> dict[str, Any]:
+    """``--storage-options`` → dict: a JSON object, or ``key=value[,key=value…]`` (values are strings)."""
+    if text is None or text == "":
+        return {}
+    if isinstance(text, dict):
+        return dict(text)
+    t = text.strip()
+    if t.startswith("{"):
+        try:
+            value = json.loads(t)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--storage-options is not valid JSON ({exc})") from None
+        if not isinstance(value, dict):
+            raise ValueError("--storage-options must be a JSON object")
+        return value
+    out: dict[str, Any] = {}
+    for item in t.split(","):
+        if not item.strip():
+            continue
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--storage-options: expected key=value, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+_cache: dict[tuple[str, str], pafs.FileSystem] = {}
+_cache_lock = threading.Lock()
+
+
+def _env_endpoint() -> str | None:
+    return os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+
+
+def _s3(options: dict[str, Any]) -> pafs.FileSystem:
+    opts = {_S3_ALIASES.get(k, k): v for k, v in options.items()}
+    endpoint = opts.pop("endpoint_override", None) or _env_endpoint()
+    if endpoint:
+        parts = urlsplit(endpoint if "://" in endpoint else f"https://{endpoint}")
+        opts["endpoint_override"] = parts.netloc
+        opts.setdefault("scheme", parts.scheme or "https")
+    region = opts.pop("region", None) or os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+    if region:
+        opts["region"] = region
+    for k in ("connect_timeout", "request_timeout"):
+        if k in opts:
+            opts[k] = float(opts[k])
+    if "allow_bucket_creation" in opts:
+        opts["allow_bucket_creation"] = str(opts["allow_bucket_creation"]).lower() in ("1", "true", "yes")
+    return pafs.S3FileSystem(**opts)
+
+
+def _filesystem(scheme: str, options: dict[str, Any]) -> pafs.FileSystem:
+    key = (scheme, json.dumps(options, sort_keys=True, default=str) + "|" + str(_env_endpoint()))
+    with _cache_lock:
+        fs = _cache.get(key)
+        if fs is not None:
+            return fs
+        if scheme in ("", "file"):
+            fs = pafs.LocalFileSystem()
+        elif scheme in _S3_SCHEMES:
+            fs = _s3(options)
+        elif scheme in _GCS_SCHEMES:
+            fs = pafs.GcsFileSystem(**options)
+        else:
+            try:
+                import fsspec
+            except ImportError:  # pragma: no cover - fsspec is a dependency
+                raise StorageError(f"{scheme}://: unknown scheme and fsspec is not installed") from None
+            try:
+                impl = fsspec.filesystem(scheme, **options)
+            except (ImportError, ValueError) as exc:
+                raise StorageError(f"{scheme}://: no file system for this scheme ({exc})") from None
+            fs = pafs.PyFileSystem(pafs.FSSpecHandler(impl))
+        _cache[key] = fs
+        return fs
+
+
+def resolve(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> tuple[pafs.FileSystem, str]:
+    """``(filesystem, path)`` for a local path or a URI; ``path`` is what that file system expects."""
+    s = os.fspath(uri)
+    scheme = _scheme(s)
+    fs = _filesystem(scheme, dict(storage_options or {}))
+    if scheme in ("", "file"):
+        return fs, os.fspath(local_path(s).absolute())
+    parts = urlsplit(s)
+    if scheme in _S3_SCHEMES + _GCS_SCHEMES:
+        return fs, f"{parts.netloc}{parts.path}".rstrip("/")
+    return fs, s.split("://", 1)[1].rstrip("/") if parts.netloc or parts.path else s
+
+
+def _wrap(uri: str | os.PathLike[str], exc: BaseException) -> StorageError:
+    if isinstance(exc, FileNotFoundError):
+        err: StorageError = StorageError(f"{os.fspath(uri)}: not found")
+        err.errno = 2
+        return err
+    return StorageError(f"{os.fspath(uri)}: {exc}")
+
+
+def stat(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> FileStat | None:
+    """Size and mtime of a file, or None when there is none (a directory counts as none)."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        info = fs.get_file_info(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+    if info.type != pafs.FileType.File:
+        return None
+    mtime = info.mtime_ns if info.mtime_ns is not None else 0
+    return FileStat(size=int(info.size or 0), mtime_ns=int(mtime))
+
+
+def exists(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> bool:
+    """True when a file or a directory (a non-empty prefix, for object stores) is there."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        return fs.get_file_info(path).type != pafs.FileType.NotFound
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+
+
+def list_files(
+    uri: str | os.PathLike[str], suffix: str | None = None, recursive: bool = False, storage_options: dict[str, Any] | None = None
+) -> list[str]:
+    """Sorted URIs (or local paths) of the files in a directory, optionally ending in ``suffix``."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True, recursive=recursive))
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+    base = os.fspath(uri).rstrip("/")
+    out = []
+    for info in infos:
+        if info.type != pafs.FileType.File or (suffix and not info.path.endswith(suffix)):
+            continue
+        rel = info.path[len(path) :].lstrip("/")
+        out.append(join(base, *rel.split("/")))
+    return sorted(out)
+
+
+def makedirs(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> None:
+    """Create a directory (local) — a no-op on object stores, where prefixes need no creation."""
+    if is_local(uri):
+        local_path(uri).mkdir(parents=True, exist_ok=True)
+
+
+def open_input(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> pa.NativeFile:
+    """A random-access readable file (for :class:`pyarrow.parquet.ParquetFile`)."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        return fs.open_input_file(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+
+
+def open_output(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> pa.NativeFile:
+    """A writable stream at ``uri`` (parent directories are created locally). Not atomic by itself."""
+    fs, path = resolve(uri, storage_options)
+    if is_local(uri):
+        local_path(uri).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return fs.open_output_stream(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+
+
+def read_bytes(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> bytes:
+    """The whole file; ``StorageError`` (errno 2 when missing) naming it otherwise."""
+    if is_local(uri):
+        try:
+            return local_path(uri).read_bytes()
+        except OSError as exc:
+            raise _wrap(uri, exc) from None
+    fs, path = resolve(uri, storage_options)
+    try:
+        with fs.open_input_stream(path) as f:
+            return f.read()
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None
+
+
+def read_text(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> str:
+    data = read_bytes(uri, storage_options)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise StorageError(f"{os.fspath(uri)}: not a UTF-8 text file") from None
+
+
+def fsync_dir(path: str | os.PathLike[str]) -> None:
+    """fsync a local directory so a rename inside it is durable (no-op where unsupported)."""
+    try:
+        fd = os.open(os.fspath(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_bytes(uri: str | os.PathLike[str], data: bytes, storage_options: dict[str, Any] | None = None) -> None:
+    """Write a whole file atomically: local ``tmp`` + fsync + rename + directory fsync; remote one PUT."""
+    if is_local(uri):
+        path = local_path(uri)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise _wrap(uri, exc) from None
+        fsync_dir(path.parent)
+        return
+    with open_output(uri, storage_options) as f:
+        f.write(data)
+
+
+def write_text(uri: str | os.PathLike[str], text: str, storage_options: dict[str, Any] | None = None) -> None:
+    write_bytes(uri, text.encode("utf-8"), storage_options)
+
+
+def delete(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None, missing_ok: bool = True) -> None:
+    """Delete one file."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        fs.delete_file(path)
+    except FileNotFoundError:
+        if not missing_ok:
+            raise _wrap(uri, FileNotFoundError()) from None
+    except (OSError, pa.ArrowException) as exc:
+        if missing_ok and stat(uri, storage_options) is None:
+            return
+        raise _wrap(uri, exc) from None
+
+
+def iter_chunks(uri: str | os.PathLike[str], chunk: int = 1 << 22, storage_options: dict[str, Any] | None = None) -> Iterator[bytes]:
+    """The file's bytes in chunks (for checksums without holding the file)."""
+    fs, path = resolve(uri, storage_options)
+    try:
+        with fs.open_input_stream(path) as f:
+            while True:
+                b = f.read(chunk)
+                if not b:
+                    return
+                yield b
+    except (OSError, pa.ArrowException) as exc:
+        raise _wrap(uri, exc) from None

@@ -1,0 +1,126 @@
+"""A local S3-compatible HTTP server for tests and benchmarks: moto in server mode on 127.0.0.1.
+
+Runs ``python -m moto.server`` in a subprocess (its own interpreter, so a busy test process does
+not slow it down) on a free loopback port and tears it down on exit::
+
+    with LocalS3Server() as s3:
+        s3.create_bucket("shards")
+        env = s3.env()            # AWS_ENDPOINT_URL, dummy credentials, region
+        ...                       # monojsg commands read and write s3://shards/...
+
+moto is a test-only dependency (the ``dev`` extra); nothing else in monojsg imports this module.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+#: Dummy credentials moto accepts (any value works; these are the ones its docs use).
+TEST_CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class LocalS3Server:
+    """moto's S3 server on ``127.0.0.1:<port>`` in a subprocess."""
+
+    def __init__(self, port: int | None = None, startup_timeout_s: float = 30.0) -> None:
+        try:
+            import moto  # noqa: F401
+        except ImportError:
+            raise RuntimeError("the local S3 server needs moto[server] (pip install 'monojsg[dev]')") from None
+        self.port = port or _free_port()
+        self.endpoint = f"http://127.0.0.1:{self.port}"
+        self.startup_timeout_s = startup_timeout_s
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> LocalS3Server:
+        env = {**os.environ, **TEST_CREDENTIALS}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+        deadline = time.monotonic() + self.startup_timeout_s
+        while time.monotonic() < deadline:
+            if self._proc.poll() is not None:
+                raise RuntimeError(f"moto server exited with code {self._proc.returncode} on port {self.port}")
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return self
+            except OSError:
+                time.sleep(0.1)
+        self.stop()
+        raise RuntimeError(f"moto server did not start on port {self.port} within {self.startup_timeout_s} s")
+
+    def stop(self) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        self._proc = None
+
+    def env(self) -> dict[str, str]:
+        """Environment variables that point pyarrow (and monojsg subprocesses) at this server."""
+        return {**TEST_CREDENTIALS, "AWS_ENDPOINT_URL": self.endpoint}
+
+    def storage_options(self) -> dict[str, Any]:
+        """The same as explicit ``storage_options`` (``--storage-options`` JSON)."""
+        return {
+            "endpoint_override": self.endpoint,
+            "access_key": TEST_CREDENTIALS["AWS_ACCESS_KEY_ID"],
+            "secret_key": TEST_CREDENTIALS["AWS_SECRET_ACCESS_KEY"],
+            "region": TEST_CREDENTIALS["AWS_DEFAULT_REGION"],
+        }
+
+    def create_bucket(self, name: str) -> str:
+        """Create a bucket; returns ``s3://name``."""
+        import pyarrow.fs as pafs
+
+        opts = self.storage_options()
+        fs = pafs.S3FileSystem(
+            access_key=opts["access_key"],
+            secret_key=opts["secret_key"],
+            region=opts["region"],
+            endpoint_override=f"127.0.0.1:{self.port}",
+            scheme="http",
+            allow_bucket_creation=True,
+        )
+        fs.create_dir(name)
+        return f"s3://{name}"
+
+    def __enter__(self) -> LocalS3Server:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+@contextmanager
+def patched_env(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables for the block and restore them after."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
