@@ -154,3 +154,42 @@ def test_validate_names_the_frame():
     rec.obj_alpha = rec.obj_alpha[:1]
     with pytest.raises(ValueError, match="frame 000003: obj_alpha has 1 entries for 2 objects"):
         rec.validate()
+
+
+def test_shards_on_s3_byte_identical_and_checked(s3_env, tmp_path):
+    """Shards, manifest and reader against a real S3-compatible server (moto on 127.0.0.1)."""
+    from monojsg import storage
+
+    _, bucket = s3_env
+    rng = np.random.default_rng(5)
+    recs = [_record(i, 2, 6, i % 2 == 0, rng) for i in range(5)]
+    local_sha = write_shard(tmp_path / "a.parquet", recs, row_group_frames=2)
+    uri = storage.join(bucket, "set", "a.parquet")
+    with ShardWriter(uri, row_group_frames=2) as w:
+        for r in recs:
+            w.write(r)
+        remote_sha = w.close()
+        size = w.num_bytes
+    assert remote_sha == local_sha and storage.read_bytes(uri) == (tmp_path / "a.parquet").read_bytes()
+    assert size == (tmp_path / "a.parquet").stat().st_size
+    entry = ShardEntry("a.parquet", [r.frame_id for r in recs], 5, remote_sha, 3, num_bytes=size)
+    Manifest("kitti", "train", {}, "0", shards=[entry]).write(storage.join(bucket, "set"))
+    back = Manifest.read(storage.join(bucket, "set"))
+    assert back.shards[0].num_bytes == size and back.shard_paths(storage.join(bucket, "set")) == [uri]
+    reader = ShardReader(storage.join(bucket, "set"), columns=["obj_class", "noc_uv"])
+    assert reader.frame_ids == [r.frame_id for r in recs]
+    np.testing.assert_array_equal(reader[3].noc_uv, recs[3].noc_uv)
+    check_schema_version(uri)
+    # a replaced (truncated) object is refused by its recorded size, naming it
+    storage.write_bytes(uri, storage.read_bytes(uri)[:-10])
+    with pytest.raises(ShardError, match=r"a\.parquet: .* bytes, the manifest says"):
+        ShardReader(storage.join(bucket, "set"))
+    # an aborted remote write leaves no object behind
+    with pytest.raises(RuntimeError):
+        with ShardWriter(storage.join(bucket, "set", "b.parquet"), row_group_frames=1) as w:
+            w.write(recs[0])
+            w.write(recs[1])
+            raise RuntimeError("boom")
+    assert storage.stat(storage.join(bucket, "set", "b.parquet")) is None
+    with pytest.raises(ShardError, match="manifest not found"):
+        Manifest.read(storage.join(bucket, "nothing-here"))

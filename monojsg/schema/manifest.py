@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
+from monojsg import storage
 from monojsg.schema.columns import MANIFEST_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, ShardError
 
 
@@ -17,6 +18,8 @@ class ShardEntry:
     num_rows: int
     sha256: str
     num_row_groups: int = 0
+    #: File size in bytes (None in manifests written before it was recorded); readers check it.
+    num_bytes: int | None = None
 
 
 @dataclass
@@ -40,34 +43,43 @@ class Manifest:
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1, sort_keys=False)
 
-    def write(self, out_dir: str | Path) -> Path:
-        """Write ``manifest.json`` atomically."""
-        path = Path(out_dir) / MANIFEST_NAME
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_json())
-        tmp.replace(path)
-        return path
+    def write(self, out_dir: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> str:
+        """Write ``manifest.json`` into ``out_dir`` (a local folder or a URI); returns its path / URI.
+
+        Locally atomic and durable (temporary file, fsync, rename, directory fsync); on an object
+        store one PUT. The manifest is the commit point of a shard set: write it after the shards.
+        """
+        uri = storage.join(out_dir, MANIFEST_NAME)
+        storage.write_text(uri, self.to_json(), storage_options)
+        return uri
 
     @classmethod
-    def read(cls, path_or_dir: str | Path) -> Manifest:
-        """Read a manifest (the file or its directory); checks the format and schema version."""
-        p = Path(path_or_dir)
-        if p.is_dir():
-            p = p / MANIFEST_NAME
+    def read(cls, path_or_dir: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> Manifest:
+        """Read a manifest (the file or its folder, local or a URI); checks the format and schema version."""
+        p = os.fspath(path_or_dir)
+        if not p.rstrip("/").endswith(".json"):
+            p = storage.join(p, MANIFEST_NAME)
         try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise ShardError(f"{p}: manifest not found (is this a 'monojsg preprocess' output folder?)") from None
+            data = json.loads(storage.read_text(p, storage_options))
+        except storage.StorageError as exc:
+            if exc.errno == 2:
+                raise ShardError(f"{p}: manifest not found (is this a 'monojsg preprocess' output folder?)") from None
+            raise ShardError(f"{p}: manifest cannot be read ({exc})") from None
         except json.JSONDecodeError as exc:
             raise ShardError(f"{p}: manifest is not valid JSON ({exc})") from None
-        if data.get("format") != MANIFEST_FORMAT:
-            raise ShardError(f"{p}: not a monojsg manifest (format={data.get('format')!r})")
+        if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
+            fmt = data.get("format") if isinstance(data, dict) else None
+            raise ShardError(f"{p}: not a monojsg manifest (format={fmt!r})")
         if data.get("schema_version") != SCHEMA_VERSION:
             raise ShardError(
                 f"{p}: schema version {data.get('schema_version')} is not supported (expects {SCHEMA_VERSION})"
             )
-        data["shards"] = [ShardEntry(**s) for s in data.get("shards", [])]
-        return cls(**data)
+        try:
+            data["shards"] = [ShardEntry(**s) for s in data.get("shards", [])]
+            return cls(**data)
+        except TypeError as exc:
+            raise ShardError(f"{p}: manifest has unexpected fields ({exc})") from None
 
-    def shard_paths(self, root: str | Path) -> list[Path]:
-        return [Path(root) / s.file for s in self.shards]
+    def shard_paths(self, root: str | os.PathLike[str]) -> list[str]:
+        """The shards' paths (or URIs) under ``root``, in manifest order."""
+        return [storage.join(root, s.file) for s in self.shards]

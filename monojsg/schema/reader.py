@@ -2,25 +2,23 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
-from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from monojsg import storage
 from monojsg.schema.codec import table_to_records
 from monojsg.schema.columns import SCHEMA_VERSION, SCHEMA_VERSION_KEY, FrameRecord, ShardError
 from monojsg.schema.manifest import Manifest
 
 
-def check_schema_version(path: str | Path, schema: pa.Schema | None = None) -> None:
-    """Raise :class:`ShardError` unless ``path`` is a shard of version :data:`SCHEMA_VERSION`."""
-    try:
-        schema = schema if schema is not None else pq.read_schema(path)
-    except FileNotFoundError:
-        raise ShardError(f"{path}: shard file not found") from None
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise ShardError(f"{path}: not a readable Parquet file ({exc})") from None
+def check_schema_version(path: str | os.PathLike[str], schema: pa.Schema | None = None, storage_options: dict[str, Any] | None = None) -> None:
+    """Raise :class:`ShardError` unless ``path`` (local or a URI) is a shard of version :data:`SCHEMA_VERSION`."""
+    if schema is None:
+        schema = open_shard(path, storage_options, check_version=False).schema_arrow
     meta = schema.metadata or {}
     version = meta.get(SCHEMA_VERSION_KEY)
     if version is None:
@@ -31,6 +29,38 @@ def check_schema_version(path: str | Path, schema: pa.Schema | None = None) -> N
             f"(expects {SCHEMA_VERSION}); re-run 'monojsg preprocess' or upgrade monojsg"
         )
 
+
+def open_shard(
+    path: str | os.PathLike[str],
+    storage_options: dict[str, Any] | None = None,
+    check_version: bool = True,
+    expected_bytes: int | None = None,
+) -> pq.ParquetFile:
+    """Open one shard (local or a URI) for reading, with clear errors naming it.
+
+    Checks the schema version, and the file size against ``expected_bytes`` (the manifest's
+    ``num_bytes``) when given: a truncated or replaced object is refused before any row is read.
+    """
+    uri = os.fspath(path)
+    try:
+        f = storage.open_input(uri, storage_options)
+    except storage.StorageError as exc:
+        if exc.errno == 2:
+            raise ShardError(f"{uri}: shard file not found") from None
+        raise ShardError(f"{uri}: shard cannot be opened ({exc})") from None
+    if expected_bytes is not None:
+        size = f.size()
+        if size != expected_bytes:
+            raise ShardError(f"{uri}: {size} bytes, the manifest says {expected_bytes}; the shard was changed or truncated")
+    try:
+        pf = pq.ParquetFile(f)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
+    if check_version:
+        check_schema_version(uri, pf.schema_arrow)
+    return pf
+
+
 class ShardReader:
     """Map-style random access to the frames of a shard directory (for evaluation and viz).
 
@@ -39,9 +69,12 @@ class ShardReader:
     ``columns``.
     """
 
-    def __init__(self, root: str | Path, columns: Iterable[str] | None = None) -> None:
-        self.root = Path(root)
-        self.manifest = Manifest.read(self.root)
+    def __init__(
+        self, root: str | os.PathLike[str], columns: Iterable[str] | None = None, storage_options: dict[str, Any] | None = None
+    ) -> None:
+        self.root = os.fspath(root)
+        self.storage_options = storage_options
+        self.manifest = Manifest.read(self.root, storage_options)
         self.columns = None if columns is None else list(dict.fromkeys(["frame_id", *columns]))
         self._index: list[tuple[int, int, int]] = []  # (shard, row group, row in group)
         self._files: list[pq.ParquetFile | None] = [None] * len(self.manifest.shards)
@@ -54,7 +87,7 @@ class ShardReader:
                 self._index.extend((si, rg, j) for j in range(n))
                 row += n
             if row != entry.num_rows:
-                raise ShardError(f"{self.root / entry.file}: {row} rows, manifest says {entry.num_rows}")
+                raise ShardError(f"{storage.join(self.root, entry.file)}: {row} rows, manifest says {entry.num_rows}")
             self.frame_ids.extend(entry.frame_ids)
         self._by_id = {fid: i for i, fid in enumerate(self.frame_ids)}
         self._cache: tuple[tuple[int, int], list[FrameRecord]] | None = None
@@ -62,11 +95,14 @@ class ShardReader:
     def _file(self, si: int) -> pq.ParquetFile:
         pf = self._files[si]
         if pf is None:
-            path = self.root / self.manifest.shards[si].file
-            if not path.exists():
-                raise ShardError(f"{path}: shard file listed in the manifest is missing")
-            check_schema_version(path)
-            pf = pq.ParquetFile(path)
+            entry = self.manifest.shards[si]
+            uri = storage.join(self.root, entry.file)
+            try:
+                pf = open_shard(uri, self.storage_options, expected_bytes=entry.num_bytes)
+            except ShardError as exc:
+                if "not found" in str(exc):
+                    raise ShardError(f"{uri}: shard file listed in the manifest is missing") from None
+                raise
             self._files[si] = pf
         return pf
 
