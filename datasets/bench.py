@@ -78,12 +78,14 @@ class OnlineKitti(torch.utils.data.Dataset):
 
     def bytes_per_frame(self) -> float:
         """Mean bytes of the image, label, calib and velodyne files read per sample."""
+        from monojsg import storage
+
         folder = self.processor.split.folder
         total = 0
         for f in self.frame_ids:
             for sub, ext in (("image_2", ".png"), ("label_2", ".txt"), ("calib", ".txt"), ("velodyne", ".bin")):
-                p = folder / sub / f"{f}{ext}"
-                total += p.stat().st_size if p.exists() else 0
+                st = storage.stat(storage.join(folder, sub, f"{f}{ext}"))
+                total += st.size if st is not None else 0
         return total / len(self.frame_ids)
 
     def __getitem__(self, i: int) -> dict[str, Any]:

@@ -18,7 +18,12 @@ Credentials come from the standard environment (``AWS_ACCESS_KEY_ID``, ``AWS_SEC
 ``AWS_SESSION_TOKEN``, ``AWS_DEFAULT_REGION``/``AWS_REGION``, ``AWS_ENDPOINT_URL[_S3]`` for an
 S3-compatible server; ``GOOGLE_APPLICATION_CREDENTIALS`` …) or from ``storage_options`` (the CLI's
 ``--storage-options``: JSON or ``key=value,key=value``), passed to the file-system constructor.
-For S3, ``endpoint_url`` is accepted as an alias of pyarrow's ``endpoint_override``.
+For S3, ``endpoint_url`` is accepted as an alias of pyarrow's ``endpoint_override``. A command's
+``--storage-options`` become the process default through :func:`set_default_options`, which
+stores them in the environment variable ``MONOJSG_STORAGE_OPTIONS`` (JSON) so that worker
+processes (multiprocessing pools, a local Ray instance; a remote Ray cluster gets it through the
+job's ``runtime_env``) use the same ones without any plumbing; an explicit ``storage_options``
+argument always wins.
 
 Atomicity. Local writes go to ``<name>.tmp``, are fsynced, renamed onto the final name, and the
 directory is fsynced, so a power cut never leaves a partial file under the final name. Object
@@ -48,6 +53,8 @@ import pyarrow.fs as pafs
 __all__ = [
     "FileStat",
     "StorageError",
+    "OPTIONS_ENV",
+    "default_options",
     "delete",
     "exists",
     "fsync_dir",
@@ -62,6 +69,7 @@ __all__ = [
     "read_bytes",
     "read_text",
     "resolve",
+    "set_default_options",
     "stat",
     "write_bytes",
     "write_text",
@@ -148,6 +156,31 @@ def parse_storage_options(text: str | dict[str, Any] | None) -> dict[str, Any]:
     return out
 
 
+#: Environment variable holding the process-wide default storage options (JSON object).
+OPTIONS_ENV = "MONOJSG_STORAGE_OPTIONS"
+
+
+def set_default_options(options: str | dict[str, Any] | None) -> dict[str, Any]:
+    """Make ``options`` (``--storage-options`` text or a dict) the default of this process and its children."""
+    opts = parse_storage_options(options)
+    if opts:
+        os.environ[OPTIONS_ENV] = json.dumps(opts, sort_keys=True)
+    else:
+        os.environ.pop(OPTIONS_ENV, None)
+    return opts
+
+
+def default_options() -> dict[str, Any]:
+    """The process-wide default storage options (``{}`` when none were set)."""
+    text = os.environ.get(OPTIONS_ENV)
+    if not text:
+        return {}
+    try:
+        return parse_storage_options(text)
+    except ValueError as exc:
+        raise StorageError(f"${OPTIONS_ENV}: {exc}") from None
+
+
 _cache: dict[tuple[str, str], pafs.FileSystem] = {}
 _cache_lock = threading.Lock()
 
@@ -204,7 +237,8 @@ def resolve(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None 
     """``(filesystem, path)`` for a local path or a URI; ``path`` is what that file system expects."""
     s = os.fspath(uri)
     scheme = _scheme(s)
-    fs = _filesystem(scheme, dict(storage_options or {}))
+    opts = default_options() if storage_options is None else dict(storage_options)
+    fs = _filesystem(scheme, {} if scheme in ("", "file") else opts)
     if scheme in ("", "file"):
         return fs, os.fspath(local_path(s).absolute())
     parts = urlsplit(s)

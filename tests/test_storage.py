@@ -62,3 +62,21 @@ def test_s3_explicit_storage_options(s3_server):
     uri = storage.join(bucket, "k.txt")
     storage.write_text(uri, "v", storage_options=opts)
     assert storage.read_text(uri, storage_options=opts) == "v"
+
+
+def test_default_options_reach_child_processes(s3_server, monkeypatch):
+    """--storage-options become the process default and reach a spawned worker through the environment."""
+    import multiprocessing as mp
+
+    for k in ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.delenv(storage.OPTIONS_ENV, raising=False)
+    bucket = s3_server.create_bucket("default-opts")
+    uri = storage.join(bucket, "child.txt")
+    storage.set_default_options(s3_server.storage_options())
+    try:
+        with mp.get_context("spawn").Pool(1) as pool:
+            pool.apply(storage.write_text, (uri, "from a child"))
+        assert storage.read_text(uri) == "from a child"
+    finally:
+        storage.set_default_options(None)

@@ -43,6 +43,20 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("bench", "preprocess-waymo"): "monojsg.cli.bench_preprocess_waymo",
 }
 
+#: Commands that read or write datasets or shards, which may live in object stores: they take
+#: ``--storage-options`` (credentials / endpoint for ``s3://``, ``gs://`` URIs; see monojsg.storage).
+STORAGE_COMMANDS = frozenset({
+    ("preprocess", "kitti"), ("preprocess", "waymo"), ("train", None), ("infer", None), ("eval", "waymo"),
+    ("viz", "noc"), ("viz", "energy"), ("diagnose", "refine"), ("report", None),
+    ("bench", "preprocess"), ("bench", "loader"), ("bench", "preprocess-waymo"),
+})
+
+STORAGE_OPTIONS_HELP = (
+    "options of the object-store file system for s3:// or gs:// paths, as JSON or key=value,key=value "
+    "(e.g. endpoint_url=http://127.0.0.1:9000,region=us-east-1); credentials otherwise come from the "
+    "standard environment (AWS_ACCESS_KEY_ID, AWS_ENDPOINT_URL, GOOGLE_APPLICATION_CREDENTIALS, ...)"
+)
+
 GROUP_HELP = {
     "synth": "generate the embedded default dataset (synthetic KITTI-format scenes)",
     "preprocess": "one-time jobs: turn a dataset into versioned Parquet shards",
@@ -94,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
                 groups[group].required = True
             sub = groups[group].add_parser(leaf, **kwargs)
         module.add_arguments(sub)
+        if (group, leaf) in STORAGE_COMMANDS and not any("--storage-options" in a.option_strings for a in sub._actions):
+            sub.add_argument("--storage-options", default=None, metavar="OPTS", help=STORAGE_OPTIONS_HELP)
         sub.set_defaults(_run=module.run)
     return parser
 
@@ -101,6 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "storage_options", None):
+        from monojsg import storage
+
+        try:
+            storage.set_default_options(args.storage_options)
+        except ValueError as exc:
+            parser.error(str(exc))
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

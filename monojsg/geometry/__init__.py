@@ -71,6 +71,8 @@ from .kitti import (
     KittiObjects,
     format_kitti_lines,
     parse_kitti_label_lines,
+    parse_split_text,
+    parse_velodyne_bytes,
     read_kitti_label,
     read_split_file,
     read_velodyne,

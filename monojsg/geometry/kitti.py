@@ -211,13 +211,18 @@ def read_split_file(path: str | Path) -> list[str]:
     token raises :class:`DataFormatError` naming the file and line.
     """
     p, text = read_text_file(path, "split")
+    return parse_split_text(text, p)
+
+
+def parse_split_text(text: str, path: str | Path | None = None) -> list[str]:
+    """:func:`read_split_file` on text already read (``path`` names it in errors)."""
     ids = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
         tok = raw.strip()
         if not tok:
             continue
         if len(tok.split()) != 1:
-            raise DataFormatError(p, f"expected one frame id per line, got {tok[:40]!r}", lineno)
+            raise DataFormatError(path, f"expected one frame id per line, got {tok[:40]!r}", lineno)
         ids.append(tok[: -len(".txt")] if tok.endswith(".txt") else tok)
     return ids
 
@@ -229,10 +234,14 @@ def read_velodyne(path: str | Path) -> np.ndarray:
         raw = p.read_bytes()
     except FileNotFoundError:
         raise DataFormatError(p, "velodyne file not found") from None
+    return parse_velodyne_bytes(raw, p)
+
+
+def parse_velodyne_bytes(raw: bytes, path: str | Path | None = None) -> np.ndarray:
+    """:func:`read_velodyne` on bytes already read (``path`` names it in errors); a read-only view."""
     if len(raw) % 16 != 0:
-        raise DataFormatError(p, f"size {len(raw)} bytes is not a multiple of 16 (4 float32 per point)")
-    pts = np.frombuffer(raw, dtype=np.float32).reshape(-1, 4)
-    return pts
+        raise DataFormatError(path, f"size {len(raw)} bytes is not a multiple of 16 (4 float32 per point)")
+    return np.frombuffer(raw, dtype=np.float32).reshape(-1, 4)
 
 
 def write_velodyne(path: str | Path, points: np.ndarray) -> None:

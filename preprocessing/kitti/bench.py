@@ -26,7 +26,7 @@ _PARTS = {"image_2": None, "calib": ".txt", "label_2": ".txt", "velodyne": ".bin
 
 def build_repeated_tree(src_root: str | Path, dst: str | Path, frames: int) -> list[str]:
     """A KITTI tree of ``frames`` frames under ``dst/training`` linking cyclically to ``src_root``'s frames."""
-    src = resolve_root(src_root) / "training"
+    src = Path(resolve_root(src_root)) / "training"
     images = sorted(p for p in (src / "image_2").iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
     if not images:
         raise FileNotFoundError(f"{src / 'image_2'}: no images to repeat")

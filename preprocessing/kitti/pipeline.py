@@ -22,6 +22,7 @@ rows: image + calibration, no objects, no NOC, ``lidar_xyz`` null.
 
 from __future__ import annotations
 
+import os
 import re
 import struct
 import time
@@ -32,14 +33,15 @@ from typing import Any
 
 import numpy as np
 
-from monojsg import __version__
+from monojsg import __version__, storage
 from monojsg.geometry import (
     DataFormatError,
     KittiObjects,
-    read_kitti_calib,
-    read_kitti_label,
+    parse_kitti_calib_text,
+    parse_kitti_label_lines,
+    parse_split_text,
+    parse_velodyne_bytes,
     read_split_file,
-    read_velodyne,
 )
 from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields
 
@@ -57,34 +59,55 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # --- layout and splits ----------------------------------------------------------------------
 
 
-def resolve_root(root_path: str | Path) -> Path:
-    """The folder holding ``training/`` / ``testing/``: ``root_path`` itself or ``root_path/object``."""
-    root = Path(root_path)
-    for cand in (root, root / "object"):
-        if (cand / "training").is_dir() or (cand / "testing").is_dir():
+def resolve_root(root_path: str | Path) -> str:
+    """The folder holding ``training/`` / ``testing/``: ``root_path`` itself or ``root_path/object``.
+
+    ``root_path`` is a local folder or an object-store URI (:mod:`monojsg.storage`); the result is
+    a string of the same kind.
+    """
+    root = os.fspath(root_path)
+    for cand in (root, storage.join(root, "object")):
+        if storage.exists(storage.join(cand, "training")) or storage.exists(storage.join(cand, "testing")):
             return cand
     raise DataFormatError(root, "no 'training/' or 'testing/' folder here (nor under 'object/'); "
                                 "--root-path must be the folder that holds them")
 
 
-def _imagesets_dir(root: Path, given: Path) -> Path:
-    for cand in (root / "ImageSets", given / "ImageSets", root.parent / "ImageSets"):
-        if cand.is_dir():
+def _absolute(uri: str) -> str:
+    return os.fspath(Path(uri).resolve()) if storage.is_local(uri) else uri
+
+
+def _parent(uri: str) -> str:
+    return os.path.dirname(uri.rstrip("/"))
+
+
+def _imagesets_dir(root: str, given: str) -> str:
+    for cand in (storage.join(root, "ImageSets"), storage.join(given, "ImageSets"), storage.join(_parent(root), "ImageSets")):
+        if storage.exists(cand):
             return cand
-    return root / "ImageSets"
+    return storage.join(root, "ImageSets")
 
 
-def _folder_ids(folder: Path) -> list[str]:
-    img = folder / "image_2"
-    if not img.is_dir():
+def _folder_ids(folder: str) -> list[str]:
+    img = storage.join(folder, "image_2")
+    files = storage.list_files(img)
+    if not files and not storage.exists(img):
         raise DataFormatError(img, "image folder not found")
-    return sorted({p.stem for p in img.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS})
+    return sorted({stem for stem, ext in (os.path.splitext(os.path.basename(f)) for f in files) if ext.lower() in IMAGE_EXTENSIONS})
+
+
+def _read_split(uri: str) -> list[str]:
+    try:
+        text = storage.read_text(uri)
+    except storage.StorageError as exc:
+        raise DataFormatError(uri, "split file not found" if exc.errno == 2 else f"split file cannot be read ({exc})") from None
+    return parse_split_text(text, uri)
 
 
 @dataclass(frozen=True)
 class KittiSplit:
     name: str  # the `split` column
-    folder: Path  # training/ or testing/
+    folder: str  # training/ or testing/ (a local path or a URI)
     frame_ids: tuple[str, ...]
     source: str  # where the ids came from
     labelled: bool
@@ -92,31 +115,33 @@ class KittiSplit:
 
 def resolve_split(root_path: str | Path, split: str | None) -> KittiSplit:
     """Frame ids and folder of ``split`` (see the module docstring)."""
-    given = Path(root_path)
+    given = os.fspath(root_path)
     root = resolve_root(given)
     sets = _imagesets_dir(root, given)
     if split is None:
-        folder = root / "training"
+        folder = storage.join(root, "training")
         return KittiSplit("training", folder, tuple(_folder_ids(folder)), f"all frames of {folder}", True)
     if split in NAMED_SPLITS:
         test = split == "test"
-        folder = root / ("testing" if test else "training")
-        f = sets / f"{split}.txt"
-        if f.is_file():
-            return KittiSplit(split, folder, tuple(read_split_file(f)), str(f), not test)
+        folder = storage.join(root, "testing" if test else "training")
+        f = storage.join(sets, f"{split}.txt")
+        if storage.stat(f) is not None:
+            return KittiSplit(split, folder, tuple(_read_split(f)), f, not test)
         if test:
             return KittiSplit(split, folder, tuple(_folder_ids(folder)), f"all frames of {folder}", False)
-        if split == "trainval" and (sets / "train.txt").is_file() and (sets / "val.txt").is_file():
-            ids = sorted(set(read_split_file(sets / "train.txt")) | set(read_split_file(sets / "val.txt")))
-            return KittiSplit(split, folder, tuple(ids), f"{sets / 'train.txt'} + {sets / 'val.txt'}", True)
+        train, val = storage.join(sets, "train.txt"), storage.join(sets, "val.txt")
+        if split == "trainval" and storage.stat(train) is not None and storage.stat(val) is not None:
+            ids = sorted(set(_read_split(train)) | set(_read_split(val)))
+            return KittiSplit(split, folder, tuple(ids), f"{train} + {val}", True)
         raise DataFormatError(f, f"split file for '{split}' not found; pass --split PATH, or omit --split "
                                  "to convert every frame of training/")
-    p = Path(split)
-    if not p.is_file():
-        raise DataFormatError(p, f"--split must be one of {', '.join(NAMED_SPLITS)} or an existing file")
-    test = p.name.lower().startswith("test")
-    folder = root / ("testing" if test else "training")
-    return KittiSplit(p.stem, folder, tuple(read_split_file(p)), str(p.resolve()), not test)
+    p = _absolute(split)
+    if storage.stat(p) is None:
+        raise DataFormatError(split, f"--split must be one of {', '.join(NAMED_SPLITS)} or an existing file")
+    name = os.path.basename(p.rstrip("/"))
+    test = name.lower().startswith("test")
+    folder = storage.join(root, "testing" if test else "training")
+    return KittiSplit(os.path.splitext(name)[0], folder, tuple(_read_split(p)), p, not test)
 
 
 # --- images ------------------------------------------------------------------------------------
@@ -184,12 +209,30 @@ def inspect_image(data: bytes, path: str | Path) -> tuple[str, int, int]:
     raise DataFormatError(path, "not a PNG or JPEG image")
 
 
-def _find_image(folder: Path, frame_id: str) -> Path:
+def _read_input(uri: str, what: str) -> bytes:
+    try:
+        return storage.read_bytes(uri)
+    except storage.StorageError as exc:
+        raise DataFormatError(uri, f"{what} file not found" if exc.errno == 2 else f"{what} file cannot be read ({exc})") from None
+
+
+def _read_image(folder: str, frame_id: str) -> tuple[str, bytes]:
+    """``(uri, bytes)`` of the frame's image, trying the extensions in order (one GET each on a store)."""
     for ext in IMAGE_EXTENSIONS:
-        p = folder / "image_2" / f"{frame_id}{ext}"
-        if p.is_file():
-            return p
-    raise DataFormatError(folder / "image_2" / f"{frame_id}.png", "image file not found")
+        uri = storage.join(folder, "image_2", f"{frame_id}{ext}")
+        try:
+            return uri, storage.read_bytes(uri)
+        except storage.StorageError as exc:
+            if exc.errno != 2:
+                raise DataFormatError(uri, f"image file cannot be read ({exc})") from None
+    raise DataFormatError(storage.join(folder, "image_2", f"{frame_id}.png"), "image file not found")
+
+
+def _read_text_input(uri: str, what: str) -> str:
+    try:
+        return _read_input(uri, what).decode("utf-8")
+    except UnicodeDecodeError:
+        raise DataFormatError(uri, f"{what} file is not text") from None
 
 
 # --- one frame ---------------------------------------------------------------------------------
@@ -207,12 +250,16 @@ class KittiFrameProcessor:
 
     def __call__(self, frame_id: str) -> FrameRecord:
         folder = self.split.folder
-        img_path = _find_image(folder, frame_id)
-        image = img_path.read_bytes()
+        img_path, image = _read_image(folder, frame_id)
         fmt, height, width = inspect_image(image, img_path)
         labelled = self.split.labelled
-        calib = read_kitti_calib(folder / "calib" / f"{frame_id}.txt", require_lidar=labelled)
-        objects = read_kitti_label(folder / "label_2" / f"{frame_id}.txt") if labelled else KittiObjects.empty()
+        calib_uri = storage.join(folder, "calib", f"{frame_id}.txt")
+        calib = parse_kitti_calib_text(_read_text_input(calib_uri, "calibration"), calib_uri, require_lidar=labelled)
+        if labelled:
+            label_uri = storage.join(folder, "label_2", f"{frame_id}.txt")
+            objects = parse_kitti_label_lines(_read_text_input(label_uri, "label").splitlines(), label_uri)
+        else:
+            objects = KittiObjects.empty()
         rec = FrameRecord(
             dataset="kitti",
             split=self.split.name,
@@ -234,7 +281,8 @@ class KittiFrameProcessor:
         )
         if not labelled:
             return rec
-        scan = read_velodyne(folder / "velodyne" / f"{frame_id}.bin")
+        velo_uri = storage.join(folder, "velodyne", f"{frame_id}.bin")
+        scan = parse_velodyne_bytes(_read_input(velo_uri, "velodyne"), velo_uri)
         pts = lidar_to_camera_fast(scan, calib.lidar_to_cam)
         t = build_noc_targets(pts, calib.P2, height, width, objects, self.margin,
                               ground_clearance=self.ground_clearance, return_masks=False)
@@ -315,8 +363,8 @@ def preprocess_kitti(
         "dataset": "kitti",
         "split": sp.name,
         "split_source": sp.source,
-        "root_path": str(resolve_root(root_path).resolve()),
-        "folder": sp.folder.name,
+        "root_path": _absolute(resolve_root(root_path)),
+        "folder": os.path.basename(sp.folder.rstrip("/")),
         "labelled": sp.labelled,
         "box_margin": float(box_margin),
         "ground_clearance": float(ground_clearance),
@@ -345,7 +393,7 @@ def preprocess_kitti(
         wall_s=round(wall, 3),
         frames_per_s=round(res.frames_processed / res.wall_s, 2) if res.wall_s > 0 and res.frames_processed else None,
         cpu_s={"parent": round(res.parent_cpu_s, 3), "workers": round(res.worker_cpu_s, 3)},
-        out_dir=str(Path(out_dir)),
+        out_dir=os.fspath(out_dir),
     )
     res.manifest.summary = summary
     res.manifest.write(out_dir)

@@ -21,6 +21,7 @@ are read whole with column projection and filtered rows.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from monojsg import storage
 from monojsg.geometry import DataFormatError
 
 from .frame import CAMERA_NAMES, CameraCalibration, CameraFrame, WaymoLabels
@@ -81,18 +83,17 @@ class WaymoSegmentError(DataFormatError):
         super().__init__(path, f"{what}: {message}")
 
 
-def component_path(root: str | Path, split: str, component: str, segment: str) -> Path:
-    return Path(root) / split / component / f"{segment}.parquet"
+def component_path(root: str | os.PathLike[str], split: str, component: str, segment: str) -> str:
+    """``<root>/<split>/<component>/<segment>.parquet`` (``root`` a local folder or a URI)."""
+    return storage.join(root, split, component, f"{segment}.parquet")
 
 
-def list_segments(root: str | Path, split: str) -> list[str]:
+def list_segments(root: str | os.PathLike[str], split: str) -> list[str]:
     """Segment names present in any required component folder of ``<root>/<split>`` (sorted)."""
-    base = Path(root) / split
     names: set[str] = set()
     for comp in REQUIRED:
-        d = base / comp
-        if d.is_dir():
-            names.update(p.stem for p in d.glob("*.parquet"))
+        for f in storage.list_files(storage.join(root, split, comp), suffix=".parquet"):
+            names.add(os.path.basename(f)[: -len(".parquet")])
     return sorted(names)
 
 
@@ -200,13 +201,13 @@ class SegmentReader:
         camera_name: int = CAMERA_NAMES["FRONT"],
         returns: tuple[int, ...] = (1, 2),
     ) -> None:
-        self.root, self.split, self.segment = Path(root), split, segment
+        self.root, self.split, self.segment = os.fspath(root), split, segment
         self.camera_name = int(camera_name)
         self.returns = tuple(returns)
-        self.paths: dict[str, Path] = {}
+        self.paths: dict[str, str] = {}
         for comp in REQUIRED + OPTIONAL:
             p = component_path(root, split, comp, segment)
-            if p.is_file():
+            if storage.stat(p) is not None:
                 self.paths[comp] = p
             elif comp in REQUIRED:
                 raise WaymoSegmentError(segment, comp, p, "component file is missing")
@@ -217,9 +218,10 @@ class SegmentReader:
 
     def _file(self, comp: str, streamed: bool = False) -> pq.ParquetFile:
         try:
+            source = storage.open_input(self.paths[comp])
             if streamed:
-                return pq.ParquetFile(self.paths[comp], buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
-            return pq.ParquetFile(self.paths[comp])
+                return pq.ParquetFile(source, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
+            return pq.ParquetFile(source)
         except (OSError, pa.ArrowInvalid) as exc:
             raise self._err(comp, f"not a readable Parquet file ({exc})") from None
 
