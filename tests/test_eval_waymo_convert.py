@@ -57,6 +57,7 @@ def record(frame_id: str, ts: int, T: np.ndarray, center, size, heading, classes
         noc_obj_index=np.zeros(0, np.int16), noc_uv=np.zeros((0, 2), np.float32), noc_xyz=np.zeros((0, 3), np.float32),
         noc_depth=np.zeros(0, np.float32), obj_difficulty=np.asarray(diff, np.int8),
         obj_source_type=np.asarray(source, dtype=object), timestamp_micros=ts,
+        obj_num_lidar_points_in_box=np.asarray(npts, np.int32), obj_num_top_lidar_points_in_box=np.asarray(npts, np.int32),
     )
 
 
@@ -83,7 +84,7 @@ def shard_dir(tmp_path):
 
 def test_camera_frame_boxes_map_back_to_the_vehicle_frame(shard_dir):
     _, _, truth = shard_dir
-    for k, (_, T, center, size, heading) in enumerate(truth):
+    for _, T, center, size, heading in truth:
         loc, dims, ry = waymo_boxes_to_kitti(center, size, heading, T)
         objs = KittiObjects(cls=np.array(["Car"] * 4, dtype=object), truncated=np.zeros(4), occluded=np.zeros(4, np.int64),
                             alpha=np.zeros(4), box2d=np.zeros((4, 4)), dims_hwl=dims, location=loc, rotation_y=ry,
@@ -92,8 +93,8 @@ def test_camera_frame_boxes_map_back_to_the_vehicle_frame(shard_dir):
         np.testing.assert_allclose(c, center, atol=1e-9)
         np.testing.assert_allclose(s, size, atol=1e-12)
         dh = np.angle(np.exp(1j * (h - heading)))
-        # level camera: exact; pitched 0.03 rad: the camera-frame box kept only the projected heading
-        assert np.abs(dh).max() < (1e-9 if k == 0 else 2e-3)
+        # exact for the level camera and for the pitched one (the inverse solves for the upright heading)
+        assert np.abs(dh).max() < 1e-9
 
 
 def test_shards_and_results_evaluate_to_ap_1(shard_dir, tmp_path):

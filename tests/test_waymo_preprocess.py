@@ -18,7 +18,6 @@ from monojsg.preprocessing.waymo import (
     WaymoSegmentError,
     convert_frame,
     preprocess_waymo,
-    waymo_difficulty,
     write_synthetic_segment,
 )
 from monojsg.preprocessing.waymo.range_image import (
@@ -30,6 +29,7 @@ from monojsg.preprocessing.waymo.range_image import (
 
 from monojsg.geometry import box_corners, noc_to_camera, project, transform_points
 from monojsg.geometry.waymo import (
+    detection_level,
     kitti_boxes_to_waymo,
     matrix_to_pose_rpy,
     points_in_waymo_boxes,
@@ -110,7 +110,8 @@ def test_pose_rpy_round_trip_and_inverse():
 
 
 def test_difficulty_rule():
-    np.testing.assert_array_equal(waymo_difficulty([0, 5, 6, 100, 100], [0, 0, 0, 0, 2]), [2, 2, 1, 1, 2])
+    # the official rule: a human level is kept (also LEVEL_1 with ≤ 5 points), unlabelled → by the count
+    np.testing.assert_array_equal(detection_level([0, 5, 6, 100, 100, 3], [0, 0, 0, 0, 2, 1]), [2, 2, 1, 1, 2, 1])
 
 
 # --- fixture, range images, v2 reading -------------------------------------------------------------

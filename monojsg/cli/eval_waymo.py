@@ -15,9 +15,12 @@ Inputs, either
                                         height, heading; GT adds num_lidar_points, difficulty;
                                         predictions add score
   --shards S --results R                the project's Waymo shards and `monojsg infer` result files
-                                        (camera frame, converted back to the vehicle frame)
+                                        (camera frame, converted back to the vehicle frame); the GT
+                                        point counts are the dataset's own (num_lidar_points_in_box,
+                                        num_top_lidar_points_in_box in --mode let), kept in the shards
 
-Protocol (3d): GT without lidar points dropped; LEVEL_2 if labelled so or ≤ 5 points; Hungarian
+Protocol (3d): GT without lidar points dropped; a labelled LEVEL_1 / LEVEL_2 is kept, an unlabelled
+box is LEVEL_2 iff it has ≤ 5 points (compute_detection_metrics_main.cc); Hungarian
 matching per frame and per breakdown shard at each score cut-off 0.00…1.00; IoU 0.7 vehicle,
 0.5 pedestrian / cyclist (--vehicle-iou 0.5 for the paper's second table); APH weights TPs by
 1 − |Δheading|/π. --mode let: LET-3D-AP / APH / APL (longitudinal tolerance max(10 % range, 0.5 m)
@@ -62,9 +65,11 @@ def run(args: argparse.Namespace) -> int:
             if not args.results:
                 print("error: --shards needs --results (the `monojsg infer` output directory)", file=sys.stderr)
                 return 2
-            gt, pred, summary = load_shards_and_results(args.shards, args.results)
+            counts = "top" if args.mode == "let" else "lidar"
+            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=counts)
             print(
-                f"read {summary.frames} frames: {summary.gt_boxes} GT boxes, {summary.pred_boxes} predictions, "
+                f"read {summary.frames} frames: {summary.gt_boxes} GT boxes ({summary.gt_without_points} without "
+                f"{'top-' if counts == 'top' else ''}lidar points, dropped), {summary.pred_boxes} predictions, "
                 f"{summary.missing_result_files} frames without a result file (no detections)"
             )
             if summary.skipped_classes:

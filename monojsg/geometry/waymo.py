@@ -21,7 +21,14 @@ existing functions: ``location = bottom_centre(T·c)``, ``dims_hwl = (h, w, l)``
 (the object x axis of :func:`monojsg.geometry.rotation_y` is ``(cos ry, 0, −sin ry)``). A camera that
 is pitched or rolled against the vehicle sees an upright vehicle box slightly tilted; a KITTI box
 cannot represent the tilt, so the conversion keeps the heading projected onto the camera's x–z plane
-(what KITTI-style Waymo converters do).
+(what KITTI-style Waymo converters do). The image of the *true* box is that of its 8 vehicle-frame
+corners (:func:`waymo_box_corners`) mapped with ``lidar_to_cam`` (:func:`waymo_box_corners_camera`).
+
+Detection levels (:func:`detection_level`): the one rule of the official metric
+(``metrics/tools/compute_detection_metrics_main.cc``) — a human ``LEVEL_1`` / ``LEVEL_2`` label is
+kept; an unlabelled (``UNKNOWN`` = 0) box is ``LEVEL_2`` when its lidar point count is at most
+:data:`LEVEL_2_MAX_POINTS`, else ``LEVEL_1``. The count is the dataset's ``num_lidar_points_in_box``
+(``num_top_lidar_points_in_box`` for the camera-only LET tool).
 """
 
 from __future__ import annotations
@@ -32,6 +39,12 @@ import numpy as np
 
 from .boxes import bottom_centre, gravity_centre, wrap_angle
 from .transforms import transform_points
+
+#: ``DifficultyLevel`` (``label.proto``): 0 UNKNOWN (not labelled), LEVEL_1, LEVEL_2.
+LEVEL_UNKNOWN, LEVEL_1, LEVEL_2 = 0, 1, 2
+#: ``kDetectionLevel2NumPointsThreshold`` of ``compute_detection_metrics_main.cc``: an unlabelled box
+#: with at most this many lidar points is LEVEL_2.
+LEVEL_2_MAX_POINTS = 5
 
 #: Waymo camera frame (x forward, y left, z up) → KITTI-style camera frame (x right, y down, z forward).
 T_WAYMO_CAM_TO_KITTI = np.array(
@@ -138,8 +151,13 @@ def waymo_boxes_to_kitti(
 def kitti_boxes_to_waymo(
     location: np.ndarray, dims_hwl: np.ndarray, rotation_y: np.ndarray, lidar_to_cam: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse of :func:`waymo_boxes_to_kitti` (exact for a level camera; otherwise the heading is the
-    vehicle-frame yaw of the camera-frame heading direction).
+    """Inverse of :func:`waymo_boxes_to_kitti`, exact for any camera rotation: the upright
+    vehicle-frame box whose KITTI-style camera-frame box is the given one.
+
+    The centre is the gravity centre mapped back as a point. The heading ``h`` is the one whose
+    direction ``d = cos h·a + sin h·b`` (``a``, ``b`` the vehicle x and y axes in the camera frame)
+    has the camera x–z angle ``rotation_y``: ``f(d) = d_z cos ry + d_x sin ry = 0`` with
+    ``g(d) = d_x cos ry − d_z sin ry > 0``, i.e. ``h = atan2(−f(a), f(b))`` or that plus π.
 
     Returns:
         ``center [N, 3]`` (vehicle frame, geometric centre), ``size_lwh [N, 3]``, ``heading [N]``.
@@ -148,11 +166,13 @@ def kitti_boxes_to_waymo(
     dims_hwl = np.asarray(dims_hwl, dtype=np.float64).reshape(-1, 3)
     ry = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
     T = np.asarray(lidar_to_cam, dtype=np.float64)
-    inv = rigid_inverse(T)
-    center = transform_points(inv, gravity_centre(location, dims_hwl))
-    d_cam = np.stack([np.cos(ry), np.zeros_like(ry), -np.sin(ry)], -1)
-    d_vehicle = d_cam @ inv[:3, :3].T
-    heading = wrap_angle(np.arctan2(d_vehicle[:, 1], d_vehicle[:, 0]))
+    center = transform_points(rigid_inverse(T), gravity_centre(location, dims_hwl))
+    a, b = T[:3, 0], T[:3, 1]  # vehicle x and y axes in the camera frame
+    c, s = np.cos(ry), np.sin(ry)
+    f_a, f_b = a[2] * c + a[0] * s, b[2] * c + b[0] * s
+    heading = np.arctan2(-f_a, f_b)
+    g = np.cos(heading) * (a[0] * c - a[2] * s) + np.sin(heading) * (b[0] * c - b[2] * s)
+    heading = wrap_angle(np.where(g < 0, heading + math.pi, heading))
     return center, dims_hwl[:, [2, 1, 0]], heading
 
 
@@ -191,6 +211,35 @@ def points_in_waymo_boxes(points: np.ndarray, center: np.ndarray, size_lwh: np.n
     return (
         (np.abs(qx) <= half[:, None, 0]) & (np.abs(qy) <= half[:, None, 1]) & (np.abs(d[..., 2]) <= half[:, None, 2])
     )
+
+
+def waymo_box_corners_camera(
+    center: np.ndarray, size_lwh: np.ndarray, heading: np.ndarray, lidar_to_cam: np.ndarray
+) -> np.ndarray:
+    """Corners ``[N, 8, 3]`` of the true (upright, vehicle-frame) Waymo boxes in the KITTI-style camera
+    frame: :func:`waymo_box_corners` mapped by ``lidar_to_cam`` ``[4, 4]``. Unlike
+    ``box_corners(*waymo_boxes_to_kitti(...))`` this keeps the tilt a pitched or rolled camera sees."""
+    corners = waymo_box_corners(center, size_lwh, heading)
+    return transform_points(np.asarray(lidar_to_cam, dtype=np.float64), corners.reshape(-1, 3)).reshape(corners.shape)
+
+
+def detection_level(
+    num_lidar_points: np.ndarray, human_level: np.ndarray, max_points: int = LEVEL_2_MAX_POINTS
+) -> np.ndarray:
+    """The official detection level ``int8 [N]`` of boxes (``compute_detection_metrics_main.cc``).
+
+    Args:
+        num_lidar_points: ``[N]`` the dataset's point count of each box (``num_lidar_points_in_box``;
+            ``num_top_lidar_points_in_box`` for the LET tool).
+        human_level: ``[N]`` ``detection_difficulty_level``: 1 / 2 labelled, anything else unlabelled.
+        max_points: unlabelled boxes with at most this many points are LEVEL_2.
+    Returns:
+        a labelled 1 / 2 kept; otherwise 2 iff ``num_lidar_points ≤ max_points``, else 1.
+    """
+    h = np.asarray(human_level).reshape(-1)
+    n = np.asarray(num_lidar_points).reshape(-1)
+    by_points = np.where(n <= max_points, LEVEL_2, LEVEL_1)
+    return np.where((h == LEVEL_1) | (h == LEVEL_2), h, by_points).astype(np.int8)
 
 
 def camera_yaw_in_vehicle(camera_extrinsic: np.ndarray) -> float:

@@ -54,8 +54,11 @@ COLUMNS: dict[str, pa.DataType] = {
     "obj_num_noc": pa.list_(pa.int32()),
     "obj_num_lidar_points": pa.list_(pa.int32()),  # all lidar points inside the (enlarged) box
     "obj_mask_rle": pa.list_(pa.list_(pa.int32())),
-    "obj_difficulty": pa.list_(pa.int8()),  # Waymo LEVEL_1 = 1 / LEVEL_2 = 2; null for KITTI
+    "obj_difficulty": pa.list_(pa.int8()),  # Waymo LEVEL_1 = 1 / LEVEL_2 = 2 (official rule); null for KITTI
     "obj_source_type": pa.list_(pa.string()),  # the dataset's own type name (Waymo TYPE_*); null for KITTI
+    # the dataset's own point counts (Waymo lidar_box); null for KITTI and absent from older shards
+    "obj_num_lidar_points_in_box": pa.list_(pa.int32()),
+    "obj_num_top_lidar_points_in_box": pa.list_(pa.int32()),
     # NOC samples, flattened over objects
     "noc_obj_index": pa.list_(pa.int16()),
     "noc_uv": pa.list_(_fixed(pa.float32(), 2)),
@@ -66,7 +69,11 @@ COLUMNS: dict[str, pa.DataType] = {
 }
 
 #: Columns that may be null (the rest are required for every row).
-NULLABLE = frozenset({"distortion", "timestamp_micros", "obj_difficulty", "obj_source_type", "lidar_xyz"})
+NULLABLE = frozenset({"distortion", "timestamp_micros", "obj_difficulty", "obj_source_type", "lidar_xyz",
+                      "obj_num_lidar_points_in_box", "obj_num_top_lidar_points_in_box"})
+#: Columns added to version 1 after its first shards were written: an older shard lacks them, reads
+#: as null there, and a consumer that needs one raises :func:`missing_column_error`.
+ADDED_COLUMNS = ("obj_num_lidar_points_in_box", "obj_num_top_lidar_points_in_box")
 
 #: ``[N, k]`` columns: name → k.
 NESTED_WIDTH = {
@@ -126,6 +133,8 @@ class FrameRecord:
     distortion: np.ndarray | None = None
     timestamp_micros: int | None = None
     lidar_xyz: np.ndarray | None = None  # [L, 3] float32
+    obj_num_lidar_points_in_box: np.ndarray | None = None  # [N] int32 (Waymo's own count)
+    obj_num_top_lidar_points_in_box: np.ndarray | None = None  # [N] int32 (Waymo's own TOP-lidar count)
 
     @property
     def num_objects(self) -> int:
@@ -167,6 +176,13 @@ class FrameRecord:
             problems.append("noc_obj_index out of range")
         if problems:
             raise ValueError(f"frame {self.frame_id}: " + "; ".join(problems))
+
+
+def missing_column_error(where: str, column: str, purpose: str) -> ShardError:
+    """The error for a shard (``where``: its path or frame) that lacks a column a consumer needs."""
+    hint = (" (the column was added to schema version 1 later; re-run 'monojsg preprocess' to write it)"
+            if column in ADDED_COLUMNS else "")
+    return ShardError(f"{where}: no column {column!r}, needed {purpose}{hint}")
 
 
 def object_fields(objects: KittiObjects) -> dict[str, Any]:

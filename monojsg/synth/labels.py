@@ -7,8 +7,10 @@
 - occlusion: from the visible fraction = visible pixels / pixels of the object alone (its mesh
   ray-cast without the other objects at the same pixel centres as the render), with the thresholds
   of :data:`~monojsg.synth.constants.OCCLUSION_VISIBLE_THRESHOLDS`.
-- objects with fewer than ``MIN_VISIBLE_PIXELS`` visible pixels get no label; far objects drawn as
-  ``DontCare`` get a DontCare line (2D box only, the other fields at KITTI's placeholder values).
+- objects with fewer than ``MIN_VISIBLE_PIXELS`` visible pixels, or whose visible pixels lie in one
+  row or one column (a box of zero width or height, :func:`visible_boxes`), get no label; far objects
+  drawn as ``DontCare`` get a DontCare line (2D box only, the other fields at KITTI's placeholder
+  values) under the same rule.
 """
 
 from __future__ import annotations
@@ -85,6 +87,38 @@ def occlusion_level(visible_fraction: float) -> int:
     return 3
 
 
+def visible_boxes(ids: np.ndarray, num_objects: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tight 2D boxes of each object's visible pixels in a render's hit-id image.
+
+    Args:
+        ids: ``int [H, W]`` hit ids (−1 sky, 0 ground, ``k + 1`` object ``k``).
+        num_objects: K.
+    Returns:
+        ``boxes float64 [K, 4]`` (x1 y1 x2 y2 of the pixel centres, NaN for objects without pixels),
+        ``counts int64 [K]`` visible pixels, and ``labelled bool [K]``: at least
+        :data:`~monojsg.synth.constants.MIN_VISIBLE_PIXELS` pixels spanning two rows and two columns,
+        so that every written box has positive width and height.
+    """
+    height, width = ids.shape
+    flat = np.asarray(ids).ravel()
+    pix = np.flatnonzero(flat > 0)
+    k_of = flat[pix] - 1
+    keep = k_of < num_objects
+    pix, k_of = pix[keep], k_of[keep]
+    counts = np.bincount(k_of, minlength=num_objects)[:num_objects].astype(np.int64)
+    rows, cols = (pix // width).astype(np.float64), (pix % width).astype(np.float64)
+    boxes = np.full((num_objects, 4), np.nan)
+    if pix.size:
+        for j, (vals, fn) in enumerate(((cols, np.minimum), (rows, np.minimum), (cols, np.maximum), (rows, np.maximum))):
+            init = np.inf if fn is np.minimum else -np.inf
+            out = np.full(num_objects, init)
+            fn.at(out, k_of, vals)
+            boxes[:, j] = np.where(counts > 0, out, np.nan)
+    with np.errstate(invalid="ignore"):
+        labelled = (counts >= C.MIN_VISIBLE_PIXELS) & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    return boxes, counts, labelled
+
+
 def make_labels(
     scene: Scene, vertices_cam: list[np.ndarray], ids: np.ndarray, P: np.ndarray, rays: np.ndarray
 ) -> tuple[KittiObjects, np.ndarray]:
@@ -100,21 +134,13 @@ def make_labels(
     """
     height, width = ids.shape
     K = len(scene.objects)
-    flat = ids.ravel()
-    pix = np.flatnonzero(flat > 0)
-    k_of = flat[pix] - 1
-    counts = np.bincount(k_of, minlength=K)
-    order = np.argsort(k_of, kind="stable")
-    pix, k_of = pix[order], k_of[order]
-    rows, cols = pix // width, pix % width
-    starts = np.searchsorted(k_of, np.arange(K))
+    boxes, counts, labelled = visible_boxes(ids, K)
 
     real, dc = [], []
     for k, ob in enumerate(scene.objects):
-        if counts[k] < C.MIN_VISIBLE_PIXELS:
+        if not labelled[k]:
             continue
-        sl = slice(starts[k], starts[k] + counts[k])
-        box = np.array([cols[sl].min(), rows[sl].min(), cols[sl].max(), rows[sl].max()], dtype=np.float64)
+        box = boxes[k]
         if ob.dont_care:
             dc.append((k, box, 0.0, 0))
             continue

@@ -12,7 +12,7 @@ Public API::
 See ``docs/waymo.md``.
 """
 
-from .frame import CameraCalibration, CameraFrame, WaymoLabels, convert_frame, frame_objects, waymo_difficulty
+from .frame import CameraCalibration, CameraFrame, WaymoLabels, convert_frame, frame_objects
 from .job import SegmentTask, WaymoJobError, convert_segment, preprocess_waymo
 from .synthetic import SyntheticConfig, write_synthetic_segment
 from .v1 import decode_frame, iter_segment_frames
@@ -33,6 +33,5 @@ __all__ = [
     "frame_objects",
     "iter_segment_frames",
     "preprocess_waymo",
-    "waymo_difficulty",
     "write_synthetic_segment",
 ]

@@ -5,10 +5,17 @@ points (vehicle frame) that project into that camera, and the frame's 3D labels.
 does the rest with the shared code: boxes into the KITTI-style camera frame
 (:mod:`monojsg.geometry.waymo`), and NOC samples / visible masks with
 :func:`monojsg.preprocessing.noc.build_noc_targets` — exactly what KITTI uses.
+
+Which box each column describes (``docs/waymo.md``): the 3D label (``obj_location``,
+``obj_dims_hwl``, ``obj_rotation_y``, ``obj_alpha``) is the KITTI-style camera-frame box, whose heading
+is projected onto the camera's x–z plane; ``obj_box2d`` and ``obj_truncated`` are the image of the
+*true* Waymo box (its 8 vehicle-frame corners projected through the camera), as Waymo's own
+``projected_lidar_box`` is; the visible masks and NOC samples belong to the 3D label's box.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,13 +23,18 @@ import numpy as np
 from monojsg.geometry import (
     BOX_EDGES,
     KittiObjects,
-    box_corners,
     gravity_centre,
     project,
     ry_to_alpha,
     transform_points,
 )
-from monojsg.geometry.waymo import intrinsics_to_P2, vehicle_to_camera, waymo_boxes_to_kitti
+from monojsg.geometry.waymo import (
+    detection_level,
+    intrinsics_to_P2,
+    vehicle_to_camera,
+    waymo_box_corners_camera,
+    waymo_boxes_to_kitti,
+)
 from monojsg.schema import FrameRecord, object_fields
 
 from ..noc import DEFAULT_MARGIN, NEAR_PLANE, build_noc_targets
@@ -32,11 +44,6 @@ WAYMO_TYPES = {0: "TYPE_UNKNOWN", 1: "TYPE_VEHICLE", 2: "TYPE_PEDESTRIAN", 3: "T
 CLASS_OF_TYPE = {1: "Car", 2: "Pedestrian", 4: "Cyclist"}
 #: ``CameraName`` enum (``dataset.proto``).
 CAMERA_NAMES = {"UNKNOWN": 0, "FRONT": 1, "FRONT_LEFT": 2, "FRONT_RIGHT": 3, "SIDE_LEFT": 4, "SIDE_RIGHT": 5}
-#: ``DifficultyLevel``: LEVEL_1 / LEVEL_2.
-LEVEL_1, LEVEL_2 = 1, 2
-#: Waymo's detection-metric rule: boxes with at most this many lidar points are LEVEL_2
-#: (``metrics/tools/compute_detection_metrics_main.cc``).
-LEVEL_2_MAX_POINTS = 5
 #: Boxes with fewer lidar points are dropped (the official evaluation drops 0-point GT, as do
 #: mmdetection3d and DEVIANT).
 DEFAULT_MIN_LIDAR_POINTS = 1
@@ -121,13 +128,6 @@ class CameraFrame:
         return f"{self.segment}/{self.timestamp_micros}"
 
 
-def waymo_difficulty(num_lidar_points: np.ndarray, human_level: np.ndarray) -> np.ndarray:
-    """LEVEL_2 when annotated LEVEL_2 or with ≤ 5 lidar points, LEVEL_1 otherwise (``int8 [N]``)."""
-    n = np.asarray(num_lidar_points).reshape(-1)
-    h = np.asarray(human_level).reshape(-1)
-    return np.where((h == LEVEL_2) | (n <= LEVEL_2_MAX_POINTS), LEVEL_2, LEVEL_1).astype(np.int8)
-
-
 def box_image_extent(corners_cam: np.ndarray, P2: np.ndarray) -> np.ndarray:
     """Unclipped image extent ``[N, 4]`` (x1 y1 x2 y2) of boxes ``[N, 8, 3]``, the part in front of the
     near plane (edges crossing it are cut there); NaN rows for boxes wholly behind it."""
@@ -157,14 +157,18 @@ def frame_objects(
 ) -> tuple[KittiObjects, np.ndarray, np.ndarray]:
     """The labelled vehicles, pedestrians and cyclists in the camera, as KITTI camera-frame objects.
 
-    Keeps types 1, 2, 4 with at least ``min_lidar_points`` points, whose box (cut by the near plane)
-    projects onto the image with positive area, and — when given — whose id Waymo projects into
-    this camera. ``box2d`` is the projected extent clipped to ``[0, W−1] × [0, H−1]``,
-    ``truncated`` the fraction of the unclipped extent's area outside the image, ``occluded`` 0
-    (Waymo has no occlusion label).
+    Keeps types 1, 2, 4 with at least ``min_lidar_points`` points (the dataset's
+    ``num_lidar_points_in_box``), whose true box (its 8 vehicle-frame corners in the camera frame,
+    cut by the near plane) projects onto the image with positive area, and — when given — whose id
+    Waymo projects into this camera. ``box2d`` is that projected extent clipped to
+    ``[0, W−1] × [0, H−1]``, ``truncated`` the fraction of the unclipped extent's area outside the
+    image, ``occluded`` 0 (Waymo has no occlusion label). The 3D fields are the KITTI-style box of
+    :func:`~monojsg.geometry.waymo.waymo_boxes_to_kitti`.
 
     Returns:
-        ``objects`` (:class:`KittiObjects`), ``difficulty int8 [N]``, ``source_type [N]`` (str).
+        ``objects`` (:class:`KittiObjects`), ``difficulty int8 [N]`` (the official level,
+        :func:`~monojsg.geometry.waymo.detection_level`), ``source_type [N]`` (str) and
+        ``index int64 [N]`` (the row of ``labels`` of each object).
     """
     W, H = int(camera.width), int(camera.height)
     P2, T = camera.P2, camera.lidar_to_cam
@@ -173,7 +177,7 @@ def frame_objects(
         keep &= np.array([str(i) in visible_ids for i in labels.id], dtype=bool).reshape(-1)
     idx = np.flatnonzero(keep)
     loc, dims, ry = waymo_boxes_to_kitti(labels.center[idx], labels.size[idx], labels.heading[idx], T)
-    extent = box_image_extent(box_corners(loc, dims, ry), P2)
+    extent = box_image_extent(waymo_box_corners_camera(labels.center[idx], labels.size[idx], labels.heading[idx], T), P2)
     lim = np.array([W - 1, H - 1, W - 1, H - 1], dtype=np.float64)
     clipped = np.clip(extent, 0, lim)
     area = lambda b: np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)  # noqa: E731
@@ -195,9 +199,9 @@ def frame_objects(
         rotation_y=ry,
         score=np.full(n, np.nan),
     )
-    difficulty = waymo_difficulty(labels.num_lidar_points[idx], labels.difficulty[idx])
+    difficulty = detection_level(labels.num_lidar_points[idx], labels.difficulty[idx])
     source = np.array([WAYMO_TYPES[int(t)] for t in labels.type[idx]], dtype=object)
-    return objects, difficulty, source
+    return objects, difficulty, source, idx
 
 
 def convert_frame(
@@ -211,7 +215,7 @@ def convert_frame(
     cam = frame.camera
     H, W = int(cam.height), int(cam.width)
     P2, T = cam.P2, cam.lidar_to_cam
-    objects, difficulty, source = frame_objects(frame.labels, cam, frame.visible_ids, min_lidar_points)
+    objects, difficulty, source, idx = frame_objects(frame.labels, cam, frame.visible_ids, min_lidar_points)
     points_cam = transform_points(T, np.asarray(frame.points_vehicle, dtype=np.float64).reshape(-1, 3))
     targets = build_noc_targets(points_cam, P2, H, W, objects, margin, return_masks=False)
     return FrameRecord(
@@ -237,4 +241,36 @@ def convert_frame(
         distortion=cam.distortion,
         timestamp_micros=int(frame.timestamp_micros),
         lidar_xyz=targets.lidar_xyz if keep_lidar else None,
+        obj_num_lidar_points_in_box=np.asarray(frame.labels.num_lidar_points)[idx].astype(np.int32),
+        obj_num_top_lidar_points_in_box=np.asarray(frame.labels.num_top_lidar_points)[idx].astype(np.int32),
     )
+
+
+class NoLidarFrames:
+    """Counts the frames of one segment that have no lidar point in the camera, and warns once.
+
+    A v1 record without range images (like the real v1 sample) converts to a row with no NOC
+    samples; that must not pass silently. Use one per segment: :meth:`observe` each converted row;
+    :attr:`count` is what the job reports per segment (summed into the job summary).
+    """
+
+    def __init__(self, segment: str, camera: str = "FRONT") -> None:
+        self.segment, self.camera = segment, camera
+        self.count = 0
+
+    def observe(self, record: FrameRecord, num_points_in_camera: int | None = None) -> None:
+        """Count ``record`` if it has no in-camera lidar point (``num_points_in_camera``, else its
+        ``lidar_xyz`` and NOC samples decide); the first such frame of the segment warns."""
+        if num_points_in_camera is None:
+            lidar = record.lidar_xyz
+            num_points_in_camera = len(lidar) if lidar is not None else len(record.noc_obj_index)
+        if num_points_in_camera > 0:
+            return
+        self.count += 1
+        if self.count == 1:
+            warnings.warn(
+                f"segment {self.segment}: frame {record.frame_id} has no lidar point in the {self.camera} camera "
+                "(a v1 record without range images?); its rows get no NOC samples. Further such frames of this "
+                "segment are only counted (frames_without_lidar in the summary).",
+                stacklevel=2,
+            )

@@ -36,7 +36,7 @@ from monojsg.schema import DEFAULT_ROW_GROUP_FRAMES, Manifest, ShardEntry, Shard
 
 from ..job import summarize_shards
 from ..noc import DEFAULT_MARGIN
-from .frame import CAMERA_NAMES, DEFAULT_MIN_LIDAR_POINTS, convert_frame
+from .frame import CAMERA_NAMES, DEFAULT_MIN_LIDAR_POINTS, NoLidarFrames, convert_frame
 from .tfrecord import TFRecordError
 from .v2 import SegmentReader, WaymoSegmentError, list_segments
 
@@ -81,6 +81,7 @@ class SegmentResult:
     wall_s: float = 0.0
     peak_rss_mb: float = 0.0
     pid: int = 0
+    frames_without_lidar: int = 0  # frames with no lidar point in the camera (warned once per segment)
 
 
 def _peak_rss_mb() -> float:
@@ -105,9 +106,13 @@ def convert_segment(task: SegmentTask) -> SegmentResult:
     out = Path(task.out_file)
     res = SegmentResult(segment=task.segment, pid=os.getpid())
     writer = ShardWriter(out, row_group_frames=task.row_group_frames)
+    no_lidar = NoLidarFrames(task.segment)
     try:
         for frame in _frames(task):
-            writer.write(convert_frame(frame, task.split, task.margin, task.min_lidar_points, task.keep_lidar))
+            rec = convert_frame(frame, task.split, task.margin, task.min_lidar_points, task.keep_lidar)
+            no_lidar.observe(rec, len(frame.points_vehicle))
+            writer.write(rec)
+        res.frames_without_lidar = no_lidar.count
         res.sha256 = writer.close()
         res.file, res.frame_ids = out.name, list(writer.frame_ids)
         res.num_rows, res.num_row_groups = writer.num_rows, writer.num_row_groups

@@ -27,8 +27,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from monojsg.geometry import box_corners, gravity_centre, transform_points
-from monojsg.geometry.waymo import pose_rpy_to_matrix, rigid_inverse, vehicle_to_camera, waymo_boxes_to_kitti
+from monojsg.geometry import gravity_centre, transform_points
+from monojsg.geometry.waymo import (
+    pose_rpy_to_matrix,
+    rigid_inverse,
+    vehicle_to_camera,
+    waymo_box_corners_camera,
+    waymo_boxes_to_kitti,
+)
 
 from ..noc import box_image_polygon
 from .frame import CAMERA_NAMES, box_image_extent
@@ -443,9 +449,9 @@ def write_synthetic_segment(
                        c(comp, "num_top_lidar_points_in_box"): pa.array(top_counts, pa.int64()),
                        c(comp, "difficulty_level.detection"): pa.array(diff, pa.int8()),
                        c(comp, "difficulty_level.tracking"): pa.array(diff, pa.int8())}, shuffle)
-        # projected boxes and the image
+        # projected boxes (of the true boxes, as Waymo's projected_lidar_box) and the image
         loc, dims, ry = waymo_boxes_to_kitti(cv_, sizes, hv, T_cam)
-        corners = box_corners(loc, dims, ry)
+        corners = waymo_box_corners_camera(cv_, sizes, hv, T_cam)
         ext = box_image_extent(corners, P2)
         clipped = np.clip(ext, 0, [W - 1, H - 1, W - 1, H - 1])
         vis = np.isfinite(ext).all(1) & ((clipped[:, 2] - clipped[:, 0]) > 0) & ((clipped[:, 3] - clipped[:, 1]) > 0)

@@ -2,12 +2,15 @@
 files (predictions), from the KITTI-style camera frame back to the Waymo vehicle frame.
 
 A shard row holds ``lidar_to_cam`` (vehicle → KITTI-style camera, 4×4). A camera-frame box
-(bottom centre, ``h w l``, ``rotation_y``) maps back through its inverse: the gravity centre
-(:func:`monojsg.geometry.gravity_centre`) is transformed as a point; the heading is the yaw of the
-box's length axis — the object x axis of :func:`monojsg.geometry.rotation_y` — transformed as a
-direction. For a camera that is pitched or rolled against the vehicle, the camera-frame box already
-lost the tilt, so the recovered heading is that of the projected direction (a few 1e-3 rad off at
-worst for Waymo's FRONT camera; the centre and size are exact).
+(bottom centre, ``h w l``, ``rotation_y``) maps back with
+:func:`monojsg.geometry.waymo.kitti_boxes_to_waymo`: the gravity centre is transformed as a point;
+the heading is that of the upright vehicle-frame box whose camera-frame heading is ``rotation_y``,
+so a shard's box maps back onto the dataset's box exactly, also for a pitched or rolled camera.
+
+Ground truth is the official one: each box's point count is the dataset's own
+(``obj_num_lidar_points_in_box``; ``obj_num_top_lidar_points_in_box`` for the camera-only LET tool),
+so the evaluator drops the 0-point boxes and levels the rest exactly as Waymo's tools do. Shards
+written before those columns existed are refused with a message naming the shard.
 """
 
 from __future__ import annotations
@@ -17,15 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from monojsg.geometry import (
-    DataFormatError,
-    KittiObjects,
-    gravity_centre,
-    read_kitti_label,
-    rotation_y,
-    transform_points,
-)
+from monojsg.geometry import DataFormatError, KittiObjects, read_kitti_label
+from monojsg.geometry.waymo import detection_level, kitti_boxes_to_waymo
 from monojsg.schema import ShardReader
+from monojsg.schema.columns import missing_column_error
 
 from .tables import TYPE_CODES, BoxTable
 
@@ -40,29 +38,29 @@ _SHARD_COLUMNS = [
     "obj_dims_hwl",
     "obj_location",
     "obj_rotation_y",
-    "obj_num_lidar_points",
+    "obj_truncated",
+    "obj_occluded",
+    "obj_alpha",
+    "obj_box2d",
     "obj_difficulty",
     "obj_source_type",
+    "obj_num_lidar_points_in_box",
+    "obj_num_top_lidar_points_in_box",
 ]
+#: ``load_shards_and_results(point_counts=...)``: which of the dataset's counts levels the GT.
+POINT_COUNT_COLUMNS = {"lidar": "obj_num_lidar_points_in_box", "top": "obj_num_top_lidar_points_in_box"}
 
 
 def kitti_objects_to_boxes(objects: KittiObjects, lidar_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """KITTI camera-frame boxes → vehicle-frame ``center [N, 3]``, ``size [N, 3]`` (l, w, h), ``heading [N]``.
+    """KITTI camera-frame boxes → vehicle-frame ``center [N, 3]``, ``size [N, 3]`` (l, w, h), ``heading [N]``
+    (:func:`monojsg.geometry.waymo.kitti_boxes_to_waymo`).
 
     Args:
         objects: boxes in the camera frame of ``lidar_to_cam``.
         lidar_to_cam: ``[4, 4]`` vehicle → camera (the shard column).
     """
-    T = np.asarray(lidar_to_cam, dtype=np.float64).reshape(4, 4)
-    inv = np.linalg.inv(T)
-    loc = np.asarray(objects.location, dtype=np.float64).reshape(-1, 3)
-    dims = np.asarray(objects.dims_hwl, dtype=np.float64).reshape(-1, 3)
-    ry = np.asarray(objects.rotation_y, dtype=np.float64).reshape(-1)
-    center = transform_points(inv, gravity_centre(loc, dims))
-    length_axis_cam = rotation_y(ry)[..., :, 0]  # the object x axis (length, heading) in the camera frame
-    length_axis = length_axis_cam @ inv[:3, :3].T
-    heading = np.arctan2(length_axis[:, 1], length_axis[:, 0])
-    return center.reshape(-1, 3), dims[:, [2, 1, 0]], heading
+    return kitti_boxes_to_waymo(objects.location, objects.dims_hwl, objects.rotation_y,
+                                np.asarray(lidar_to_cam, dtype=np.float64).reshape(4, 4))
 
 
 def split_frame_id(frame_id: str, timestamp_micros: int | None) -> tuple[str, int]:
@@ -105,6 +103,7 @@ class ConversionSummary:
     gt_boxes: int = 0
     pred_boxes: int = 0
     missing_result_files: int = 0
+    gt_without_points: int = 0  # GT boxes with a 0 dataset point count (dropped by the protocol)
     skipped_classes: dict[str, int] = field(default_factory=dict)
 
     def skip(self, name: str) -> None:
@@ -142,7 +141,7 @@ def _table(parts: dict[str, list], kind: str) -> BoxTable:
 
 
 def load_shards_and_results(
-    shards: str | Path, results_dir: str | Path | None = None
+    shards: str | Path, results_dir: str | Path | None = None, point_counts: str = "lidar"
 ) -> tuple[BoxTable, BoxTable, ConversionSummary]:
     """Ground truth from a Waymo shard directory and, optionally, predictions from result files.
 
@@ -150,11 +149,22 @@ def load_shards_and_results(
         shards: a ``monojsg preprocess waymo`` output directory (``manifest.json`` + shards).
         results_dir: ``monojsg infer`` output: ``R/<frame_id>.txt`` (or ``R/<segment>_<timestamp>.txt``)
             per frame, 16 KITTI fields with the score; a missing file means no detections.
+        point_counts: ``"lidar"`` — each GT box's ``num_lidar_points`` is the dataset's
+            ``num_lidar_points_in_box`` and its level the shard's (official) ``obj_difficulty``
+            (3D AP, ``compute_detection_metrics_main.cc``); ``"top"`` — ``num_top_lidar_points_in_box``
+            and levels from that count alone (the camera-only LET tool).
     Returns:
         ``(gt, pred, summary)``; classes other than Car / Pedestrian / Cyclist (/ Sign) are skipped
         and counted in ``summary.skipped_classes``.
+    Raises:
+        ShardError naming the shard when it lacks the dataset's point counts (written before they
+        were kept); DataFormatError for a missing results directory or a bad result file.
     """
-    reader = ShardReader(shards, columns=[c for c in _SHARD_COLUMNS if c != "frame_id"])
+    if point_counts not in POINT_COUNT_COLUMNS:
+        raise ValueError(f"point_counts must be one of {sorted(POINT_COUNT_COLUMNS)}, got {point_counts!r}")
+    count_column = POINT_COUNT_COLUMNS[point_counts]
+    reader = ShardReader(shards, columns=_SHARD_COLUMNS)
+    shard_of = {fid: e.file for e in reader.manifest.shards for fid in e.frame_ids}
     res = None if results_dir is None else Path(results_dir)
     if res is not None and not res.is_dir():
         raise DataFormatError(res, "results directory not found")
@@ -167,28 +177,26 @@ def load_shards_and_results(
         rec = reader[i]
         seg, ts = split_frame_id(rec.frame_id, rec.timestamp_micros)
         summary.frames += 1
-        gt_obj = KittiObjects(
-            cls=np.asarray(rec.obj_class, dtype=object),
-            truncated=np.zeros(rec.num_objects),
-            occluded=np.zeros(rec.num_objects, np.int64),
-            alpha=np.zeros(rec.num_objects),
-            box2d=np.zeros((rec.num_objects, 4)),
-            dims_hwl=np.asarray(rec.obj_dims_hwl, np.float64).reshape(-1, 3),
-            location=np.asarray(rec.obj_location, np.float64).reshape(-1, 3),
-            rotation_y=np.asarray(rec.obj_rotation_y, np.float64).reshape(-1),
-            score=np.full(rec.num_objects, np.nan),
-        )
+        counts = getattr(rec, count_column)
+        if counts is None:
+            where = f"{Path(shards) / shard_of.get(rec.frame_id, '?')} (frame {rec.frame_id})"
+            raise missing_column_error(where, count_column, "for the official Waymo ground truth (0-point boxes "
+                                       "dropped, levels from the dataset's own point counts)")
+        counts = np.asarray(counts, np.int64).reshape(-1)
         types = _types_of(rec.obj_class, rec.obj_source_type)
         for c in np.asarray(rec.obj_class, dtype=object)[types == 0]:
             summary.skip(f"gt:{c}")
         keep = types > 0
         if keep.any():
-            center, size, heading = kitti_objects_to_boxes(gt_obj[keep], rec.lidar_to_cam)
-            diff = np.zeros(rec.num_objects, np.int8) if rec.obj_difficulty is None else np.asarray(rec.obj_difficulty)
+            center, size, heading = kitti_objects_to_boxes(rec.objects()[keep], rec.lidar_to_cam)
+            if point_counts == "lidar" and rec.obj_difficulty is not None:
+                human = np.asarray(rec.obj_difficulty, np.int64).reshape(-1)
+            else:
+                human = np.zeros(rec.num_objects, np.int64)
             _append(gt_parts, seg, ts, types[keep], center, size, heading,
-                    num_lidar_points=np.asarray(rec.obj_num_lidar_points, np.int64)[keep],
-                    difficulty=diff[keep].astype(np.int8))
+                    num_lidar_points=counts[keep], difficulty=detection_level(counts, human)[keep])
             summary.gt_boxes += int(keep.sum())
+            summary.gt_without_points += int((counts[keep] <= 0).sum())
         if res is None:
             continue
         path = _result_path(res, rec.frame_id)
@@ -209,6 +217,6 @@ def load_shards_and_results(
     return _table(gt_parts, "gt"), _table(pd_parts, "pred"), summary
 
 
-def shards_to_ground_truth(shards: str | Path) -> BoxTable:
+def shards_to_ground_truth(shards: str | Path, point_counts: str = "lidar") -> BoxTable:
     """The ground-truth table of a Waymo shard directory (see :func:`load_shards_and_results`)."""
-    return load_shards_and_results(shards, None)[0]
+    return load_shards_and_results(shards, None, point_counts)[0]

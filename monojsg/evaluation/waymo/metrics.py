@@ -36,14 +36,16 @@ from pathlib import Path
 
 import numpy as np
 
+from monojsg.geometry.waymo import LEVEL_2_MAX_POINTS, detection_level
+
 from .assignment import max_weight_assignment
 from .iou import CAMERA_LOCATION, heading_accuracy, iou_3d_pairwise, let_align, longitudinal_affinity
 from .tables import TYPE_CODES, TYPE_NAMES, BoxTable
 
 #: ``kMaxIoU`` of iou.cc: IoUs are quantised to integers for the Hungarian matcher.
 MAX_IOU_QUANT = 1_000_000
-#: ``kDetectionLevel2NumPointsThreshold`` of compute_detection_metrics_main.cc.
-LEVEL2_MAX_POINTS = 5
+#: ``kDetectionLevel2NumPointsThreshold`` of compute_detection_metrics_main.cc (defined with the rule).
+LEVEL2_MAX_POINTS = LEVEL_2_MAX_POINTS
 #: breakdown_generator.cc ``kNearRange`` / ``kMidRange`` (m).
 RANGE_EDGES = (30.0, 50.0)
 RANGE_NAMES = ("RANGE_[0,30)", "RANGE_[30,50)", "RANGE_[50,+inf)")
@@ -172,11 +174,9 @@ class WaymoEvalResult:
 
 def effective_levels(num_lidar_points: np.ndarray, difficulty: np.ndarray, max_points: int = LEVEL2_MAX_POINTS) -> np.ndarray:
     """The detection level ``[N]`` int8: a labelled 1 / 2 is kept, 0 (unlabelled) becomes 2 iff
-    ``num_lidar_points ≤ max_points`` else 1 (compute_detection_metrics_main.cc)."""
-    d = np.asarray(difficulty, dtype=np.int8)
-    n = np.asarray(num_lidar_points)
-    by_points = np.where(n <= max_points, 2, 1).astype(np.int8)
-    return np.where((d == 1) | (d == 2), d, by_points).astype(np.int8)
+    ``num_lidar_points ≤ max_points`` else 1 — :func:`monojsg.geometry.waymo.detection_level`, the one
+    rule shared with the preprocessing."""
+    return detection_level(num_lidar_points, difficulty, max_points)
 
 
 def prepare_ground_truth(gt: BoxTable, config: WaymoEvalConfig) -> BoxTable:
