@@ -36,6 +36,7 @@ from monojsg.geometry import (
 )
 from monojsg.geometry.flip import image_flip_matrix
 from monojsg.schema import FrameRecord
+from monojsg.schema.codec import rle_values_at
 
 from .config import OUTPUT_STRIDE, PHOTOMETRIC_RANGE, LoaderConfig
 
@@ -291,13 +292,6 @@ class FrameView:
     def image(self) -> np.ndarray:
         """RGB ``uint8 [Hr, Wr, 3]`` of the input image (mirrored if ``flipped``), unpadded."""
         return cv2.flip(self.content, 1) if self.flipped else self.content
-
-
-def _rle_values_at(counts: np.ndarray, flat_index: np.ndarray) -> np.ndarray:
-    """Values of a COCO RLE mask (column-major flat, first run zeros) at ``flat_index [P]``."""
-    ends = np.cumsum(counts, dtype=np.int64)
-    run = np.searchsorted(ends, flat_index, side="right")
-    return (run % 2 == 1) & (run < len(counts))
 
 
 #: Transport dtype of the object-slot maps (``max_objects`` ≤ 32767, checked).
@@ -571,7 +565,7 @@ class TargetBuilder:
             ys = np.flatnonzero(row_ok & (row >= r_lo) & (row <= r_hi))
             if xs.size == 0 or ys.size == 0:
                 continue
-            hit = _rle_values_at(counts, col[xs][None, :] * H + row[ys][:, None])
+            hit = rle_values_at(counts, col[xs][None, :] * H + row[ys][:, None])
             sub = fg[np.ix_(ys, xs)]
             sub[hit] = j
             fg[np.ix_(ys, xs)] = sub

@@ -53,8 +53,11 @@ from monojsg.geometry import (
     half_extents,
     project,
     rotation_y,
+    unproject,
 )
-from monojsg.geometry.transforms import MIN_DEPTH
+from monojsg.geometry.boxes import inside_enlarged_box, points_in_boxes_sparse
+from monojsg.geometry.transforms import MIN_DEPTH, project_columns
+from monojsg.schema.codec import rle_from_labels
 
 #: Default total enlargement of each box dimension (m); official MonoJSG configs,
 #: ``GenerateNocs(box_outside_range=0.1)``.
@@ -128,15 +131,10 @@ def zbuffer(points_cam: np.ndarray, P2: np.ndarray, height: int, width: int):
         ``pix int64 [L]`` (row-major pixel index ``row·W + col``).
     """
     pts = np.asarray(points_cam, dtype=np.float64)
-    P = np.asarray(P2, dtype=np.float64)
-    # Row operations over the transposed points (free when the caller passes an [N, 3] view of a
-    # contiguous [3, N] array, as the KITTI job does); same arithmetic as `project`, no BLAS.
-    q = np.ascontiguousarray(pts.T)
-    x, y, z = q[0], q[1], q[2]
-    w = x * P[2, 0] + y * P[2, 1] + z * P[2, 2] + P[2, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = (x * P[0, 0] + y * P[0, 1] + z * P[0, 2] + P[0, 3]) / w
-        v = (x * P[1, 0] + y * P[1, 1] + z * P[1, 2] + P[1, 3]) / w
+    # the fast path of `project` (contiguous coordinate rows; free when the caller passes an [N, 3]
+    # view of a contiguous [3, N] array, as `transform_points_columns` returns and the KITTI job uses)
+    u, v, w = project_columns(pts, P2)
+    z = pts[:, 2]
     col = np.floor(u + 0.5)
     row = np.floor(v + 0.5)
     ok = (z > 0) & (np.abs(w) >= MIN_DEPTH) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
@@ -207,10 +205,9 @@ def ray_box_entry_depth(u: np.ndarray, v: np.ndarray, P2: np.ndarray, location: 
     The ray of a pixel is ``unproject((u, v), z, P2)`` for ``z > 0``, affine in ``z``; the entry is
     the slab-method intersection with the box in its object frame, clamped to ``NEAR_PLANE``.
     """
-    fu, fv, cu, cv = P2[0, 0], P2[1, 1], P2[0, 2], P2[1, 2]
-    tx, ty, tz = P2[0, 3], P2[1, 3], P2[2, 3]
-    a = np.stack([(u * tz - tx) / fu, (v * tz - ty) / fv, np.zeros_like(u)], -1)  # ray point at z = 0
-    b = np.stack([(u - cu) / fu, (v - cv) / fv, np.ones_like(u)], -1)  # d(point)/dz
+    uv = np.stack([u, v], -1)
+    a = unproject(uv, np.zeros_like(u), P2)  # ray point at z = 0
+    b = unproject(uv, np.ones_like(u), P2) - a  # d(point)/dz
     R = rotation_y(np.float64(ry))
     q0 = (a - gravity_centre(location, dims_hwl)) @ R  # object frame: R^T (p - c) as row vectors
     q1 = b @ R
@@ -277,83 +274,32 @@ def visible_owner_map(P2: np.ndarray, height: int, width: int, location: np.ndar
     return owner
 
 
-def rle_from_labels(labels_cm: np.ndarray, num_objects: int) -> list[np.ndarray]:
-    """COCO uncompressed RLE of every mask ``labels == k`` from one label image, in one pass.
-
-    Args:
-        labels_cm: ``int [H·W]`` the label image flattened **column-major** (−1 = none).
-        num_objects: N.
-    Returns:
-        ``N × int32 [R]`` counts (first run zeros; objects without pixels get ``[H·W]``).
-    """
-    total = labels_cm.size
-    change = np.flatnonzero(labels_cm[1:] != labels_cm[:-1]) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [total]])
-    vals = labels_cm[starts]
-    keep = vals >= 0
-    starts, ends, vals = starts[keep], ends[keep], vals[keep]
-    out: list[np.ndarray] = [np.array([total], dtype=np.int32)] * num_objects
-    if vals.size == 0:
-        return list(out)
-    order = np.argsort(vals, kind="stable")
-    starts, ends, vals = starts[order], ends[order], vals[order]
-    bounds = np.flatnonzero(np.diff(vals)) + 1
-    groups_start = np.concatenate([[0], bounds])
-    groups_end = np.concatenate([bounds, [vals.size]])
-    for g0, g1 in zip(groups_start, groups_end):
-        k = int(vals[g0])
-        s, e = starts[g0:g1], ends[g0:g1]
-        # runs: zeros before each one-run, the one-run, and the trailing zeros
-        zeros = np.empty(s.size, dtype=np.int64)
-        zeros[0] = s[0]
-        zeros[1:] = s[1:] - e[:-1]
-        counts = np.empty(2 * s.size + 1, dtype=np.int64)
-        counts[0:-1:2] = zeros
-        counts[1::2] = e - s
-        counts[-1] = total - e[-1]
-        out[k] = (counts if counts[-1] else counts[:-1]).astype(np.int32)  # no empty trailing run
-    return out
+def _above_ground(noc: np.ndarray, dims_hwl: np.ndarray, ground_clearance: float) -> np.ndarray:
+    """The ground rule (5): height above the bottom face ``h/2·(1 − noc_y)`` reaches ``ground_clearance``."""
+    return half_extents(dims_hwl)[..., 1] * (1 - noc[..., 1]) >= ground_clearance
 
 
 def _inside_rule(noc: np.ndarray, dims_hwl: np.ndarray, margin: float, ground_clearance: float) -> np.ndarray:
     """In-box test with the enlarged box and the ground rule; ``noc [..., 3]``, ``dims_hwl [..., 3]``."""
-    half = half_extents(dims_hwl)
-    limit = 1 + (margin / 2) / half
-    inside = (np.abs(noc) <= limit).all(-1)
-    # height above the bottom face: h/2 − y_obj = h/2·(1 − noc_y) must reach ground_clearance
-    inside &= half[..., 1] * (1 - noc[..., 1]) >= ground_clearance
-    return inside
+    return inside_enlarged_box(noc, dims_hwl, margin) & _above_ground(noc, dims_hwl, ground_clearance)
 
 
-def _claim_by_boxes(points: np.ndarray, loc: np.ndarray, dims: np.ndarray, ry: np.ndarray, elig: np.ndarray,
-                    margin: float, ground_clearance: float):
-    """Which ``points [M, 3]`` lie in an eligible object's enlarged box (ground rule applied).
-
-    Returns ``(index into points, object index, noc)``; a point in several boxes goes to the lowest
-    object index.
-    """
-    centre = gravity_centre(loc[elig], dims[elig])
-    radius = 0.5 * np.linalg.norm(dims[elig] + margin, axis=-1)  # bounding spheres of the enlarged boxes
-    lo, hi = (centre - radius[:, None]).min(0), (centre + radius[:, None]).max(0)
-    near = np.flatnonzero(((points >= lo) & (points <= hi)).all(1))  # one pass; most points are far from boxes
-    sub = points[near]
-    taken = np.zeros(near.size, dtype=bool)
-    out_i, out_k, out_noc = [], [], []
-    for j, kk in enumerate(elig):
-        c = np.flatnonzero(~taken & (np.abs(sub - centre[j]) <= radius[j]).all(1))
-        if c.size == 0:
-            continue
-        nj = camera_to_noc(sub[c], loc[kk], dims[kk], ry[kk])
-        ins = _inside_rule(nj, dims[kk], margin, ground_clearance)
-        if ins.any():
-            taken[c[ins]] = True
-            out_i.append(near[c[ins]])
-            out_k.append(np.full(int(ins.sum()), kk, dtype=np.int64))
-            out_noc.append(nj[ins])
-    if not out_i:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
-    return np.concatenate(out_i), np.concatenate(out_k), np.concatenate(out_noc)
+def _points_in_objects(points: np.ndarray, loc: np.ndarray, dims: np.ndarray, ry: np.ndarray, elig: np.ndarray,
+                       margin: float, ground_clearance: float, exclusive: bool):
+    """``(index into points, object index, noc)`` of the ``points [M, 3]`` in an eligible object's enlarged
+    box with the ground rule applied (:func:`monojsg.geometry.boxes.points_in_boxes_sparse`); with
+    ``exclusive`` a point in several boxes goes to the lowest object index only."""
+    i, j, noc = points_in_boxes_sparse(points, loc[elig], dims[elig], ry[elig], margin)
+    k = elig[j]
+    ok = _above_ground(noc, dims[k], ground_clearance)
+    i, k, noc = i[ok], k[ok], noc[ok]
+    if exclusive and i.size:
+        order = np.lexsort((k, i))  # by point, then object
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = i[order[1:]] != i[order[:-1]]
+        sel = np.sort(order[first])  # keep the (object, point) order of the pairs
+        i, k, noc = i[sel], k[sel], noc[sel]
+    return i, k, noc
 
 
 def build_noc_targets(
@@ -413,7 +359,7 @@ def build_noc_targets(
     unclaimed[sel] = False
     rest = np.flatnonzero(unclaimed)
     if rest.size and elig.size:
-        g_idx, g_k, g_noc = _claim_by_boxes(zb[rest], loc, dims, ry, elig, margin, ground_clearance)
+        g_idx, g_k, g_noc = _points_in_objects(zb[rest], loc, dims, ry, elig, margin, ground_clearance, exclusive=True)
         if g_idx.size:
             moved = rest[g_idx]
             owner.reshape(-1)[pix[moved]] = g_k
@@ -429,17 +375,8 @@ def build_noc_targets(
     # --- all input points inside each enlarged box ------------------------------------------
     obj_num_lidar = np.zeros(n_obj, dtype=np.int32)
     if elig.size and pts.shape[0]:
-        centre = gravity_centre(loc[elig], dims[elig])
-        radius = 0.5 * np.linalg.norm(dims[elig] + margin, axis=-1)  # half-diagonal of the enlarged box
-        lo, hi = (centre - radius[:, None]).min(0), (centre + radius[:, None]).max(0)
-        near = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(1))
-        sub = pts[near]
-        for j, kk in enumerate(elig):
-            c = np.flatnonzero((np.abs(sub - centre[j]) <= radius[j]).all(1))
-            if c.size == 0:
-                continue
-            nj = camera_to_noc(sub[c], loc[kk], dims[kk], ry[kk])
-            obj_num_lidar[kk] = int(_inside_rule(nj, dims[kk], margin, ground_clearance).sum())
+        _, in_k, _ = _points_in_objects(pts, loc, dims, ry, elig, margin, ground_clearance, exclusive=False)
+        obj_num_lidar = np.bincount(in_k, minlength=n_obj).astype(np.int32)
 
     return NocTargets(
         noc_obj_index=k.astype(np.int16),

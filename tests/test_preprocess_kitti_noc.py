@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from monojsg.preprocessing.noc import box_image_polygon, build_noc_targets, ray_box_entry_depth, rle_from_labels
+from monojsg.preprocessing.noc import box_image_polygon, build_noc_targets, ray_box_entry_depth
 
 from monojsg.geometry import (
     KittiObjects,
@@ -13,6 +13,7 @@ from monojsg.geometry import (
     project,
 )
 from monojsg.schema import mask_to_rle, rle_to_mask
+from monojsg.schema.codec import rle_from_labels
 
 P2 = np.array([[700.0, 0.0, 320.0, 0.0], [0.0, 700.0, 120.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 H, W = 240, 640

@@ -29,7 +29,11 @@ Object frame and NOC (normalized object coordinates)::
 
 Corner order, edges and the front face: :mod:`monojsg.geometry.boxes`. Horizontal flip of image,
 P2, 2D/3D boxes, NOC (width component negated), pixel positions and masks:
-:mod:`monojsg.geometry.flip`. Everything accepts numpy arrays or torch tensors (differentiable).
+:mod:`monojsg.geometry.flip`. Everything accepts numpy arrays or torch tensors (differentiable), except
+the numpy fast paths, each next to its reference form and tested against it:
+:func:`transform_points_columns` / :func:`project_columns` (coordinate rows, for whole lidar scans) and
+:func:`points_in_boxes_sparse` (pairs instead of the dense ``[K, N]`` test). Waymo frames, boxes and
+detection levels: :mod:`monojsg.geometry.waymo`.
 """
 
 from .boxes import (
@@ -46,8 +50,10 @@ from .boxes import (
     encode_heading,
     gravity_centre,
     half_extents,
+    inside_enlarged_box,
     noc_to_camera,
     points_in_boxes,
+    points_in_boxes_sparse,
     project_box_corners,
     ray_angle,
     ry_to_alpha,
@@ -83,8 +89,10 @@ from .transforms import (
     apply_image_affine_to_uv,
     image_affine,
     project,
+    project_columns,
     rotation_y,
     transform_points,
+    transform_points_columns,
     unproject,
 )
 

@@ -136,8 +136,19 @@ def alpha_to_ry(alpha, x, z):
     return wrap_angle(alpha + ray_angle(x, z))
 
 
+def inside_enlarged_box(noc, dims_hwl, margin: float = 0.0):
+    """``bool [...]``: NOC points ``[..., 3]`` inside their box ``dims_hwl [..., 3]`` enlarged by ``margin``
+    metres in total per dimension (``margin/2`` each side): ``|noc_i| ≤ 1 + (margin/2)/half_i``."""
+    mod = ns(noc, dims_hwl)
+    limit = 1 + (margin / 2) / half_extents(dims_hwl)
+    return (mod.abs(noc) <= limit).all(-1) if mod is np else (noc.abs() <= limit).all(-1)
+
+
 def points_in_boxes(points, location, dims_hwl, ry, margin: float = 0.0):
     """Which points lie inside which boxes, each box enlarged by ``margin`` metres in total per dimension.
+
+    The reference form (dense, every point against every box); :func:`points_in_boxes_sparse` is
+    the fast path for many points and few boxes.
 
     Args:
         points: ``Tensor[N, 3]`` camera frame. location / dims_hwl: ``Tensor[K, 3]``, ry: ``Tensor[K]``.
@@ -145,11 +156,49 @@ def points_in_boxes(points, location, dims_hwl, ry, margin: float = 0.0):
     Returns:
         ``noc [K, N, 3]`` of every point in every box and ``inside [K, N]`` (bool).
     """
-    mod = ns(points, location)
     noc = camera_to_noc(points[None, :, :], location[:, None, :], dims_hwl[:, None, :], ry[:, None])
-    limit = 1 + (margin / 2) / half_extents(dims_hwl)  # [K, 3]
-    inside = (mod.abs(noc) <= limit[:, None, :]).all(-1) if mod is np else (noc.abs() <= limit[:, None, :]).all(-1)
-    return noc, inside
+    return noc, inside_enlarged_box(noc, dims_hwl[:, None, :], margin)
+
+
+def points_in_boxes_sparse(points: np.ndarray, location: np.ndarray, dims_hwl: np.ndarray, ry: np.ndarray,
+                           margin: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (point, box) pairs of :func:`points_in_boxes` (numpy), without the dense ``[K, N]`` test.
+
+    Points outside the union of the boxes' bounding cubes are dropped in one pass; each box then tests
+    only the points within its bounding sphere's cube (radius: half the diagonal of the enlarged box).
+
+    Args:
+        points: ``[N, 3]``; location / dims_hwl: ``[K, 3]``; ry: ``[K]``; margin as :func:`points_in_boxes`.
+    Returns:
+        ``point_index int64 [P]``, ``box_index int64 [P]`` (sorted by box, then point) and
+        ``noc float64 [P, 3]`` — exactly the pairs where ``points_in_boxes(...)[1]`` is true (tested).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    loc = np.asarray(location, dtype=np.float64).reshape(-1, 3)
+    dims = np.asarray(dims_hwl, dtype=np.float64).reshape(-1, 3)
+    ry = np.asarray(ry, dtype=np.float64).reshape(-1)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+    if pts.shape[0] == 0 or loc.shape[0] == 0:
+        return empty
+    centre = gravity_centre(loc, dims)
+    radius = 0.5 * np.linalg.norm(dims + margin, axis=-1)
+    lo, hi = (centre - radius[:, None]).min(0), (centre + radius[:, None]).max(0)
+    near = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(1))  # one pass; most points are far from boxes
+    sub = pts[near]
+    out_i, out_k, out_noc = [], [], []
+    for k in range(loc.shape[0]):
+        c = np.flatnonzero((np.abs(sub - centre[k]) <= radius[k]).all(1))
+        if c.size == 0:
+            continue
+        nk = camera_to_noc(sub[c], loc[k], dims[k], ry[k])
+        ins = inside_enlarged_box(nk, dims[k], margin)
+        if ins.any():
+            out_i.append(near[c[ins]])
+            out_k.append(np.full(int(ins.sum()), k, dtype=np.int64))
+            out_noc.append(nk[ins])
+    if not out_i:
+        return empty
+    return np.concatenate(out_i), np.concatenate(out_k), np.concatenate(out_noc)
 
 
 def boxes2d_from_points(uv, width: int | None = None, height: int | None = None):

@@ -22,21 +22,50 @@ from ._backend import is_torch, ns, stack
 MIN_DEPTH = 1e-3
 
 
-def _affine_np(points, R, t):
-    """``points @ R.T + t`` for numpy ``points [..., 3]`` and one ``R [k, 3]``, ``t [k]``.
+def _affine_rows(q: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(R @ q + t[:, None])`` ``[k, N]`` for coordinate rows ``q [3, N]`` (contiguous), as k·3 fused
+    row operations: no BLAS call, so it is as fast single-threaded as BLAS and does not suffer BLAS
+    thread oversubscription on a loaded machine (a multi-threaded ``[120k, 3] @ [3, 3]`` was
+    measured 10× slower there)."""
+    dtype = np.result_type(q.dtype, R.dtype)
+    out = np.empty((R.shape[0], q.shape[1]), dtype=dtype)
+    for i in range(R.shape[0]):
+        out[i] = q[0] * R[i, 0] + q[1] * R[i, 1] + q[2] * R[i, 2] + t[i]
+    return out
 
-    Written as k·3 fused row operations over a contiguous transposed copy: no BLAS call, so it is
-    as fast single-threaded as BLAS and does not suffer BLAS thread oversubscription on a loaded
-    machine (a multi-threaded ``[120k, 3] @ [3, 3]`` was measured 10× slower there).
-    """
+
+def _affine_np(points, R, t):
+    """``points @ R.T + t`` for numpy ``points [..., 3]`` and one ``R [k, 3]``, ``t [k]`` (row operations
+    over a contiguous transposed copy, :func:`_affine_rows`)."""
     pts = np.asarray(points)
     flat = pts.reshape(-1, 3)
-    q = np.ascontiguousarray(flat.T)
-    dtype = np.result_type(pts.dtype, R.dtype)
-    out = np.empty((flat.shape[0], R.shape[0]), dtype=dtype)
-    for i in range(R.shape[0]):
-        out[:, i] = q[0] * R[i, 0] + q[1] * R[i, 1] + q[2] * R[i, 2] + t[i]
+    out = np.ascontiguousarray(_affine_rows(np.ascontiguousarray(flat.T), R, t).T)
     return out.reshape(*pts.shape[:-1], R.shape[0])
+
+
+def transform_points_columns(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Fast path of :func:`transform_points` for numpy: ``[N, 3]`` points (any float dtype) → float64
+    ``[N, 3]`` returned as the transpose of a contiguous ``[3, N]`` array, so each coordinate is a
+    contiguous row (what :func:`project_columns` and the z-buffer read without a copy). Same values
+    as ``transform_points(T, points)`` (tested)."""
+    q = np.ascontiguousarray(np.asarray(points)[:, :3].T, dtype=np.float64)
+    T = np.asarray(T, dtype=np.float64)
+    return _affine_rows(q, T[:3, :3], T[:3, 3]).T
+
+
+def project_columns(points: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fast path of :func:`project` for numpy ``points [N, 3]`` and one ``P [3, 4]``: ``u [N]``,
+    ``v [N]``, ``w [N]`` as separate contiguous arrays (free of a copy when ``points`` is an ``[N, 3]``
+    view of a contiguous ``[3, N]`` array, as :func:`transform_points_columns` returns).
+
+    Unlike :func:`project`, ``u, v`` are the plain quotient: where ``|w| < MIN_DEPTH`` (behind or at
+    the camera) they are whatever the division gives (±inf / NaN, no warning); elsewhere they equal
+    ``project(points, P)`` (tested).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    h = _affine_rows(np.ascontiguousarray(np.asarray(points, dtype=np.float64).T), P[:, :3], P[:, 3])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[0] / h[2], h[1] / h[2], h[2]
 
 
 def rotation_y(ry):

@@ -19,6 +19,50 @@ from monojsg.schema.columns import (
 )
 
 # --- RLE (COCO uncompressed) --------------------------------------------------------------
+# The one encoder is :func:`rle_from_labels` (every object's mask of a label image in one pass;
+# :func:`mask_to_rle` is its one-mask case). The decoders: :func:`rle_to_mask` (the reference, dense)
+# and :func:`rle_values_at` (its fast path at given pixels), tested against each other.
+
+
+def rle_from_labels(labels_cm: np.ndarray, num_objects: int) -> list[np.ndarray]:
+    """COCO uncompressed RLE of every mask ``labels == k`` from one label image, in one pass.
+
+    Args:
+        labels_cm: ``int [H·W]`` the label image flattened **column-major** (−1 = none).
+        num_objects: N.
+    Returns:
+        ``N × int32 [R]`` counts (first run zeros, no empty trailing run; objects without pixels get
+        ``[H·W]``).
+    """
+    labels_cm = np.asarray(labels_cm).reshape(-1)
+    total = labels_cm.size
+    change = np.flatnonzero(labels_cm[1:] != labels_cm[:-1]) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [total]])
+    vals = labels_cm[starts] if total else np.zeros(0, dtype=np.int64)
+    keep = vals >= 0
+    starts, ends, vals = starts[keep], ends[keep], vals[keep]
+    out: list[np.ndarray] = [np.array([total], dtype=np.int32)] * num_objects
+    if vals.size == 0:
+        return list(out)
+    order = np.argsort(vals, kind="stable")
+    starts, ends, vals = starts[order], ends[order], vals[order]
+    bounds = np.flatnonzero(np.diff(vals)) + 1
+    groups_start = np.concatenate([[0], bounds])
+    groups_end = np.concatenate([bounds, [vals.size]])
+    for g0, g1 in zip(groups_start, groups_end):
+        k = int(vals[g0])
+        s, e = starts[g0:g1], ends[g0:g1]
+        # runs: zeros before each one-run, the one-run, and the trailing zeros
+        zeros = np.empty(s.size, dtype=np.int64)
+        zeros[0] = s[0]
+        zeros[1:] = s[1:] - e[:-1]
+        counts = np.empty(2 * s.size + 1, dtype=np.int64)
+        counts[0:-1:2] = zeros
+        counts[1::2] = e - s
+        counts[-1] = total - e[-1]
+        out[k] = (counts if counts[-1] else counts[:-1]).astype(np.int32)  # no empty trailing run
+    return out
 
 
 def mask_to_rle(mask: np.ndarray) -> np.ndarray:
@@ -26,12 +70,7 @@ def mask_to_rle(mask: np.ndarray) -> np.ndarray:
     flat = np.asarray(mask, dtype=bool).reshape(-1, order="F")
     if flat.size == 0:
         return np.zeros(0, dtype=np.int32)
-    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    counts = np.diff(bounds)
-    if flat[0]:
-        counts = np.concatenate([[0], counts])
-    return counts.astype(np.int32)
+    return rle_from_labels(np.where(flat, 0, -1), 1)[0]
 
 
 def rle_to_mask(counts: Sequence[int] | np.ndarray, height: int, width: int) -> np.ndarray:
@@ -44,6 +83,15 @@ def rle_to_mask(counts: Sequence[int] | np.ndarray, height: int, width: int) -> 
     values[1::2] = True
     flat = np.repeat(values, counts)
     return flat.reshape((width, height)).T
+
+
+def rle_values_at(counts: Sequence[int] | np.ndarray, flat_index: np.ndarray) -> np.ndarray:
+    """Fast path of :func:`rle_to_mask` at a few pixels: ``bool [P]`` values of the mask at column-major
+    flat indices ``flat_index [P]`` (``col·H + row``), without decoding the whole mask."""
+    counts = np.asarray(counts, dtype=np.int64)
+    ends = np.cumsum(counts)
+    run = np.searchsorted(ends, np.asarray(flat_index), side="right")
+    return (run % 2 == 1) & (run < len(counts))
 
 
 def rle_area(counts: Sequence[int] | np.ndarray) -> int:

@@ -41,6 +41,7 @@ from monojsg.geometry import (
     read_split_file,
     read_velodyne,
 )
+from monojsg.geometry.transforms import transform_points_columns
 from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields
 
 from ..job import ON_ERROR_CHOICES, JobError, plan_shards, run_sharded_job, summarize_shards
@@ -235,7 +236,7 @@ class KittiFrameProcessor:
         if not labelled:
             return rec
         scan = read_velodyne(folder / "velodyne" / f"{frame_id}.bin")
-        pts = lidar_to_camera_fast(scan, calib.lidar_to_cam)
+        pts = transform_points_columns(calib.lidar_to_cam, scan)
         t = build_noc_targets(pts, calib.P2, height, width, objects, self.margin,
                               ground_clearance=self.ground_clearance, return_masks=False)
         rec.obj_num_noc = t.obj_num_noc
@@ -247,20 +248,6 @@ class KittiFrameProcessor:
         rec.noc_depth = t.noc_depth
         rec.lidar_xyz = t.lidar_xyz if self.store_lidar else None
         return rec
-
-
-def lidar_to_camera_fast(scan: np.ndarray, lidar_to_cam: np.ndarray) -> np.ndarray:
-    """``transform_points(lidar_to_cam, scan[:, :3])`` in float64, as an ``[N, 3]`` view of a ``[3, N]`` array.
-
-    The same arithmetic as :func:`monojsg.geometry.transform_points`, laid out so that
-    :func:`~monojsg.preprocessing.noc.build_noc_targets` reads the coordinates as contiguous rows.
-    """
-    q = np.ascontiguousarray(scan[:, :3].T, dtype=np.float64)
-    T = np.asarray(lidar_to_cam, dtype=np.float64)
-    out = np.empty_like(q)
-    for i in range(3):
-        out[i] = q[0] * T[i, 0] + q[1] * T[i, 1] + q[2] * T[i, 2] + T[i, 3]
-    return out.T
 
 
 # --- the job -----------------------------------------------------------------------------------
