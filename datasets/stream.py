@@ -53,7 +53,13 @@ from .targets import LOADER_COLUMNS, SampleError, TargetBuilder, finish_batch
 DEFAULT_SHUFFLE_BUFFER = 32
 #: Row-group files kept open per worker.
 _OPEN_FILES = 4
-#: Salt separating the buffer-shuffle stream from the row-group permutation stream.
+#: Last word of the buffer-shuffle generator's key ``(seed, epoch, rank, logical, _BUFFER_SALT)``.
+#: ``SeedSequence`` ignores trailing zero words (``[s, e, 0, 0]`` seeds exactly like ``[s, e]``), so
+#: without a non-zero last word rank 0's first logical pass would draw the very numbers of the
+#: row-group permutation ``(seed, epoch)``. Any non-zero 32-bit value separates the streams; this
+#: one is arbitrary (the fast-inverse-square-root constant, a recognisable word) and is kept because
+#: changing it would change every shuffle order (``tests/test_loader_seeds.py`` checks the
+#: separation).
 _BUFFER_SALT = 0x5F3759DF
 
 
