@@ -45,7 +45,6 @@ import cv2
 import numpy as np
 
 from monojsg.geometry import (
-    BOX_EDGES,
     KittiObjects,
     box_corners,
     camera_to_noc,
@@ -55,7 +54,7 @@ from monojsg.geometry import (
     rotation_y,
     unproject,
 )
-from monojsg.geometry.boxes import inside_enlarged_box, points_in_boxes_sparse
+from monojsg.geometry.boxes import clip_box_near_plane, inside_enlarged_box, points_in_boxes_sparse
 from monojsg.geometry.transforms import MIN_DEPTH, project_columns
 from monojsg.schema.codec import rle_from_labels
 
@@ -180,16 +179,10 @@ def box_image_polygon(corners: np.ndarray, P2: np.ndarray, height: int, width: i
     The box ``corners [8, 3]`` is clipped by the plane ``z = NEAR_PLANE``, the remaining vertices
     projected with ``P2``, their convex hull taken and clipped to ``[-0.5, W-0.5] × [-0.5, H-0.5]``.
     """
-    z = corners[:, 2]
-    front = z >= NEAR_PLANE
-    if not front.any():
+    verts, valid = clip_box_near_plane(corners, NEAR_PLANE)
+    if not valid.any():
         return np.zeros((0, 2))
-    verts = corners[front]
-    if not front.all():
-        a, b = corners[BOX_EDGES[:, 0]], corners[BOX_EDGES[:, 1]]
-        cross = front[BOX_EDGES[:, 0]] != front[BOX_EDGES[:, 1]]
-        t = (NEAR_PLANE - a[cross, 2]) / (b[cross, 2] - a[cross, 2])
-        verts = np.concatenate([verts, a[cross] + t[:, None] * (b[cross] - a[cross])])
+    verts = verts[valid]
     uv, _ = project(verts, P2)
     hull_idx = cv2.convexHull(uv.astype(np.float32), returnPoints=False).reshape(-1)
     hull = uv[hull_idx]  # float64 vertices (the float32 copy only orders them)

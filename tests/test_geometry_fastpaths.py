@@ -135,3 +135,45 @@ def test_the_former_copies_are_gone():
     assert noc.rle_from_labels is codec.rle_from_labels and not hasattr(noc, "_claim_by_boxes")
     assert not hasattr(targets, "_rle_values_at") and targets.rle_values_at is codec.rle_values_at
     assert convert.kitti_boxes_to_waymo is kitti_boxes_to_waymo
+
+
+def test_noc_in_box_rule_is_the_dense_rule_with_the_ground_band():
+    """The one in-box loop of the NOC targets (claim and count) against the dense reference."""
+    from monojsg.preprocessing.noc import _points_in_objects
+
+    rng = np.random.default_rng(5)
+    overlaps = 0
+    for trial in range(10):
+        K = 5
+        loc = np.stack([rng.uniform(-3, 3, K), np.full(K, 1.7), rng.uniform(8, 14, K)], 1)  # overlapping boxes
+        dims = np.stack([rng.uniform(1, 2, K), rng.uniform(1, 2, K), rng.uniform(2, 5, K)], 1)
+        ry = rng.uniform(-math.pi, math.pi, K)
+        pts = np.concatenate([rng.normal(0, 10, (300, 3)), np.repeat(loc, 40, 0) + rng.normal(0, 1.5, (200, 3)) - [0, 0.8, 0]])
+        elig = np.flatnonzero(rng.random(K) < 0.8)
+        margin, gc = 0.1, 0.1
+        noc, inside = points_in_boxes(pts, loc, dims, ry, margin)
+        ground = (dims[:, 0] / 2)[:, None] * (1 - noc[..., 1]) >= gc  # h/2 · (1 − noc_y): height above the bottom
+        rule = inside & ground & np.isin(np.arange(K), elig)[:, None]
+        i, k, got = _points_in_objects(pts, loc, dims, ry, elig, margin, gc, exclusive=False)
+        kk, ii = np.nonzero(rule)
+        np.testing.assert_array_equal(k, kk, err_msg=str(trial))
+        np.testing.assert_array_equal(i, ii)
+        np.testing.assert_allclose(got, noc[kk, ii], atol=1e-12)
+        i, k, _ = _points_in_objects(pts, loc, dims, ry, elig, margin, gc, exclusive=True)
+        owner = np.where(rule.any(0), rule.argmax(0), -1)  # the lowest object index containing each point
+        assert np.array_equal(np.sort(i), np.flatnonzero(owner >= 0)) and np.array_equal(owner[i], k)
+        overlaps += int((rule.sum(0) >= 2).sum())
+    assert overlaps > 0  # points in two boxes were exercised
+
+
+def test_clip_box_near_plane():
+    from monojsg.geometry import clip_box_near_plane
+
+    corners = box_corners(np.array([[0.0, 1.0, 1.0], [0.0, 1.0, 20.0]]), np.array([[1.5, 1.6, 4.0]] * 2),
+                          np.array([0.3, 0.3]))
+    verts, valid = clip_box_near_plane(corners, 0.05)
+    assert verts.shape == (2, 20, 3) and valid[1, :8].all() and not valid[1, 8:].any()
+    crossing = valid[0, 8:]
+    assert 0 < crossing.sum() < 12 and 0 < valid[0, :8].sum() < 8
+    np.testing.assert_allclose(verts[0, 8:][crossing, 2], 0.05)
+    assert (verts[0][valid[0]][:, 2] >= 0.05 - 1e-12).all()

@@ -46,6 +46,7 @@ from .boxes import (
     box_corners,
     boxes2d_from_points,
     camera_to_noc,
+    clip_box_near_plane,
     decode_heading,
     encode_heading,
     gravity_centre,

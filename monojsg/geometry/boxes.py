@@ -114,6 +114,21 @@ def box_corners(location, dims_hwl, ry):
     return noc_to_camera(corners, location[..., None, :], dims_hwl[..., None, :], ry[..., None])
 
 
+def clip_box_near_plane(corners: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray]:
+    """The part of boxes in front of the plane ``z = near``: vertices ``[..., 20, 3]`` (the 8 corners,
+    then the 12 edge points of :data:`BOX_EDGES` at ``z = near``) and ``valid bool [..., 20]`` (corners
+    with ``z ≥ near``, and the points of the edges that cross the plane). The valid vertices are the
+    vertices of the clipped solid, so its projection is their convex hull (numpy, ``corners [..., 8, 3]``)."""
+    corners = np.asarray(corners, dtype=np.float64)
+    a, b = corners[..., BOX_EDGES[:, 0], :], corners[..., BOX_EDGES[:, 1], :]  # [..., 12, 3]
+    za, zb = a[..., 2], b[..., 2]
+    cross = (za >= near) != (zb >= near)
+    t = np.where(cross, (near - za) / np.where(cross, zb - za, 1.0), 0.0)
+    verts = np.concatenate([corners, a + t[..., None] * (b - a)], axis=-2)
+    valid = np.concatenate([corners[..., 2] >= near, cross], axis=-1)
+    return verts, valid
+
+
 def project_box_corners(location, dims_hwl, ry, P):
     """Corners projected with ``P`` (3×4): ``uv [..., 8, 2]`` and camera depth ``z [..., 8]``."""
     corners = box_corners(location, dims_hwl, ry)

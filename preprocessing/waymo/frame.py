@@ -21,13 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from monojsg.geometry import (
-    BOX_EDGES,
     KittiObjects,
     gravity_centre,
     project,
     ry_to_alpha,
     transform_points,
 )
+from monojsg.geometry.boxes import clip_box_near_plane
 from monojsg.geometry.waymo import (
     detection_level,
     intrinsics_to_P2,
@@ -131,18 +131,11 @@ class CameraFrame:
 def box_image_extent(corners_cam: np.ndarray, P2: np.ndarray) -> np.ndarray:
     """Unclipped image extent ``[N, 4]`` (x1 y1 x2 y2) of boxes ``[N, 8, 3]``, the part in front of the
     near plane (edges crossing it are cut there); NaN rows for boxes wholly behind it."""
-    corners = np.asarray(corners_cam, dtype=np.float64)
-    a, b = corners[:, BOX_EDGES[:, 0]], corners[:, BOX_EDGES[:, 1]]  # [N, 12, 3]
-    za, zb = a[..., 2], b[..., 2]
-    cross = (za >= NEAR_PLANE) != (zb >= NEAR_PLANE)
-    t = np.where(cross, (NEAR_PLANE - za) / np.where(cross, zb - za, 1.0), 0.0)
-    cut = a + t[..., None] * (b - a)
-    verts = np.concatenate([corners, cut], axis=1)  # [N, 20, 3]
-    valid = np.concatenate([corners[..., 2] >= NEAR_PLANE, cross], axis=1)
+    verts, valid = clip_box_near_plane(np.asarray(corners_cam, dtype=np.float64).reshape(-1, 8, 3), NEAR_PLANE)
     uv, _ = project(verts, P2)
     u = np.where(valid, uv[..., 0], np.nan)
     v = np.where(valid, uv[..., 1], np.nan)
-    out = np.full((corners.shape[0], 4), np.nan)
+    out = np.full((verts.shape[0], 4), np.nan)
     ok = valid.any(1)
     if ok.any():
         out[ok] = np.stack([np.nanmin(u[ok], 1), np.nanmin(v[ok], 1), np.nanmax(u[ok], 1), np.nanmax(v[ok], 1)], -1)
