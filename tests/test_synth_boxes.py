@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from monojsg.synth.labels import visible_boxes
-
 
 def _random_hit_ids(seed: int, height: int = 40, width: int = 64) -> tuple[np.ndarray, int]:
     """A hit-id image with blobs, one-row and one-column strips, single pixels and occluders."""
@@ -28,6 +26,8 @@ def _random_hit_ids(seed: int, height: int = 40, width: int = 64) -> tuple[np.nd
 
 
 def test_visible_boxes_never_degenerate_over_many_seeds():
+    from monojsg.synth.labels import visible_boxes
+
     seen_rejected = seen_kept = 0
     for seed in range(400):
         ids, K = _random_hit_ids(seed)

@@ -147,7 +147,7 @@ def frame_objects(
     camera: CameraCalibration,
     visible_ids: set[str] | None = None,
     min_lidar_points: int = DEFAULT_MIN_LIDAR_POINTS,
-) -> tuple[KittiObjects, np.ndarray, np.ndarray]:
+) -> tuple[KittiObjects, np.ndarray, np.ndarray, np.ndarray]:
     """The labelled vehicles, pedestrians and cyclists in the camera, as KITTI camera-frame objects.
 
     Keeps types 1, 2, 4 with at least ``min_lidar_points`` points (the dataset's
