@@ -125,7 +125,7 @@ def test_shards_keep_the_datasets_point_counts(converted):
         np.testing.assert_array_equal(rec.obj_difficulty, detection_level(rec.obj_num_lidar_points_in_box,
                                                                           _human_levels(root, rec)))
     assert n_diff > 0  # the project's own in-camera count is a different number
-    assert n_zero >= 0
+    assert n_zero > 0  # --min-lidar-points 0 keeps the 0-point boxes (the evaluation drops them)
 
 
 def _ids_in_camera(root) -> dict[int, list[str]]:
@@ -283,6 +283,6 @@ def test_no_lidar_warning_is_once_per_segment():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         for _ in range(3):
-            c.observe(rec)
+            c.observe(rec, 0)
         c.observe(rec, 10)
     assert c.count == 3 and len(caught) == 1

@@ -247,16 +247,15 @@ class NoLidarFrames:
     :attr:`count` is what the job reports per segment (summed into the job summary).
     """
 
-    def __init__(self, segment: str, camera: str = "FRONT") -> None:
-        self.segment, self.camera = segment, camera
+    def __init__(self, segment: str, camera: str | int = "FRONT") -> None:
+        names = {v: k for k, v in CAMERA_NAMES.items()}
+        self.segment = segment
+        self.camera = camera if isinstance(camera, str) else names.get(int(camera), str(camera))
         self.count = 0
 
-    def observe(self, record: FrameRecord, num_points_in_camera: int | None = None) -> None:
-        """Count ``record`` if it has no in-camera lidar point (``num_points_in_camera``, else its
-        ``lidar_xyz`` and NOC samples decide); the first such frame of the segment warns."""
-        if num_points_in_camera is None:
-            lidar = record.lidar_xyz
-            num_points_in_camera = len(lidar) if lidar is not None else len(record.noc_obj_index)
+    def observe(self, record: FrameRecord, num_points_in_camera: int) -> None:
+        """Count ``record`` if its frame had no lidar point in the camera (``num_points_in_camera``:
+        ``len(frame.points_vehicle)`` of its :class:`CameraFrame`); the segment's first such frame warns."""
         if num_points_in_camera > 0:
             return
         self.count += 1

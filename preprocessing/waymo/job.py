@@ -106,7 +106,7 @@ def convert_segment(task: SegmentTask) -> SegmentResult:
     out = Path(task.out_file)
     res = SegmentResult(segment=task.segment, pid=os.getpid())
     writer = ShardWriter(out, row_group_frames=task.row_group_frames)
-    no_lidar = NoLidarFrames(task.segment)
+    no_lidar = NoLidarFrames(task.segment, task.camera_name)
     try:
         for frame in _frames(task):
             rec = convert_frame(frame, task.split, task.margin, task.min_lidar_points, task.keep_lidar)
