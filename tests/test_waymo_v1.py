@@ -131,6 +131,23 @@ def test_real_v1_frame_converts(waymo_sample_root, tmp_path):
     assert rec.noc_obj_index.size == 0  # this sample ships without range images
 
 
+def test_real_v1_box2d_is_the_image_box_of_the_true_box(waymo_sample_root):
+    """obj_box2d is the image box of the true Waymo box, like Waymo's own projected_lidar_labels (issue
+    16): on the real frame the 6 boxes beyond 30 m match Waymo's box of the same id within 0.5 px (the 2D
+    box of the KITTI-style box was 0.6–2.4 px off); the two near ones (8 m) differ by up to ~4 px there
+    (Waymo's boxes model the rolling shutter, ours are global-shutter and distortion-free)."""
+    from monojsg.preprocessing.waymo.frame import frame_objects
+
+    record = next(read_records(waymo_sample_root / REAL))
+    frame = decode_frame(record)
+    objects, _, _, idx = frame_objects(frame.labels, frame.camera, frame.visible_ids)
+    waymo2d = _front_projected_boxes(record)
+    err = np.array([np.abs(b - waymo2d[str(i)]).max() for b, i in zip(objects.box2d, frame.labels.id[idx])])
+    far = objects.location[:, 2] > 30
+    assert len(err) == 8 and far.sum() == 6
+    assert (err[far] < 0.5).all() and err.max() < 5.0, np.round(err, 2)
+
+
 def test_corrupt_crc_names_segment_and_component(waymo_sample_root, tmp_path):
     raw = bytearray((waymo_sample_root / REAL).read_bytes())
     raw[len(raw) // 2] ^= 0xFF
