@@ -133,8 +133,8 @@ def test_real_v1_frame_converts(waymo_sample_root, tmp_path):
 
 def test_real_v1_box2d_is_the_image_box_of_the_true_box(waymo_sample_root):
     """obj_box2d is the image box of the true Waymo box, like Waymo's own projected_lidar_labels (issue
-    16): on the real frame the 6 boxes beyond 30 m match Waymo's box of the same id within 0.5 px (the 2D
-    box of the KITTI-style box was 0.6–2.4 px off); the two near ones (8 m) differ by up to ~4 px there
+    16): on the real frame the 6 boxes beyond 30 m match Waymo's box of the same id within 0.5 px (the
+    extent of the KITTI-style box does not); the two near ones (8 m) differ by up to ~4 px there
     (Waymo's boxes model the rolling shutter, ours are global-shutter and distortion-free)."""
     from monojsg.preprocessing.waymo.frame import frame_objects
 
