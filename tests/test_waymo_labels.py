@@ -286,3 +286,13 @@ def test_no_lidar_warning_is_once_per_segment():
             c.observe(rec, 0)
         c.observe(rec, 10)
     assert c.count == 3 and len(caught) == 1
+
+
+def test_eval_refuses_shards_of_another_dataset(tmp_path, capsys):
+    from monojsg.datasets.testing import write_synthetic_shards
+
+    out = tmp_path / "other"
+    write_synthetic_shards(out, num_frames=2)
+    (tmp_path / "r").mkdir()
+    assert main(["eval", "waymo", "--shards", str(out), "--results", str(tmp_path / "r")]) == 2
+    assert "not a Waymo one" in capsys.readouterr().err

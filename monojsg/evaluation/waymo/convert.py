@@ -22,7 +22,7 @@ import numpy as np
 
 from monojsg.geometry import DataFormatError, KittiObjects, read_kitti_label
 from monojsg.geometry.waymo import detection_level, kitti_boxes_to_waymo
-from monojsg.schema import ShardReader
+from monojsg.schema import ShardError, ShardReader
 from monojsg.schema.columns import missing_column_error
 
 from .tables import TYPE_CODES, BoxTable
@@ -31,6 +31,7 @@ from .tables import TYPE_CODES, BoxTable
 CLASS_TO_TYPE = {"Car": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST", "Sign": "SIGN"}
 
 _SHARD_COLUMNS = [
+    "dataset",
     "frame_id",
     "timestamp_micros",
     "lidar_to_cam",
@@ -178,8 +179,10 @@ def load_shards_and_results(
         seg, ts = split_frame_id(rec.frame_id, rec.timestamp_micros)
         summary.frames += 1
         counts = getattr(rec, count_column)
+        where = f"{Path(shards) / shard_of.get(rec.frame_id, '?')} (frame {rec.frame_id})"
+        if rec.dataset != "waymo":
+            raise ShardError(f"{where}: a {rec.dataset!r} shard, not a Waymo one (monojsg preprocess waymo)")
         if counts is None:
-            where = f"{Path(shards) / shard_of.get(rec.frame_id, '?')} (frame {rec.frame_id})"
             raise missing_column_error(where, count_column, "for the official Waymo ground truth (0-point boxes "
                                        "dropped, levels from the dataset's own point counts)")
         counts = np.asarray(counts, np.int64).reshape(-1)
