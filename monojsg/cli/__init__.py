@@ -33,6 +33,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("eval", "waymo"): "monojsg.cli.eval_waymo",
     ("viz", "noc"): "monojsg.cli.viz_noc",
     ("viz", "energy"): "monojsg.cli.viz_energy",
+    ("report", None): "monojsg.cli.report",
     ("diagnose", "refine"): "monojsg.cli.diagnose_refine",
     ("bench", "preprocess"): "monojsg.cli.bench_preprocess",
     ("bench", "synth"): "monojsg.cli.bench_synth",

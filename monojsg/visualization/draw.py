@@ -7,6 +7,7 @@ Geometry comes from :mod:`monojsg.geometry` (corner order, edges, front face, pr
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -28,6 +29,8 @@ CLASS_COLOURS: dict[str, tuple[int, int, int]] = {
 PRED_COLOUR = (0, 215, 255)  # amber, distinct from every class colour
 DEFAULT_COLOUR = (200, 200, 200)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
+#: Image width (px) at which :class:`Style` has unit scale (KITTI's 1242-px colour images).
+REFERENCE_WIDTH = 1242
 #: Corners nearer than this (m) are treated as behind the camera and their edges are not drawn.
 NEAR_PLANE = 0.1
 
@@ -133,35 +136,223 @@ def overlay_masks(
     return res
 
 
-def put_text(image: np.ndarray, text: str, org: tuple[int, int], colour=(255, 255, 255), scale: float = 0.5) -> None:
-    """Text with a dark halo (in place), readable on any background."""
-    cv2.putText(image, text, org, FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(image, text, org, FONT, scale, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
+def text_size(text: str, scale: float, thickness: int = 1) -> tuple[int, int, int]:
+    """``(width, height above the baseline, descent)`` in pixels of ``text`` drawn by :func:`put_text`."""
+    (w, h), base = cv2.getTextSize(text, FONT, scale, thickness)
+    halo = halo_width(thickness)
+    return w + 2 * halo, h + halo, base + halo
 
 
-def header_bar(width: int, lines: Sequence[str], height: int = 22) -> np.ndarray:
-    bar = np.full((height * len(lines) + 6, width, 3), 32, np.uint8)
-    for i, line in enumerate(lines):
-        put_text(bar, line, (6, 16 + i * height), (235, 235, 235), 0.5)
+def halo_width(thickness: int) -> int:
+    return max(1, int(thickness))
+
+
+def put_text(
+    image: np.ndarray, text: str, org: tuple[int, int], colour=(255, 255, 255), scale: float = 0.5,
+    thickness: int = 1, halo: bool = True,
+) -> None:
+    """Text at ``org`` (left end of the baseline) with a dark halo (in place), readable on any background.
+
+    The halo is the same glyphs in black, stamped at offsets of ``halo_width`` pixels, so it is
+    registered with the text whatever its length (a thicker black copy is not: OpenCV advances
+    each glyph by its stroke width, so a long thick copy drifts to the right of the thin one).
+    """
+    x, y = int(org[0]), int(org[1])
+    if halo:
+        r = halo_width(thickness)
+        for dx in (-r, 0, r):
+            for dy in (-r, 0, r):
+                if dx or dy:
+                    cv2.putText(image, text, (x + dx, y + dy), FONT, scale, (0, 0, 0), thickness, cv2.LINE_AA)
+    cv2.putText(image, text, (x, y), FONT, scale, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
+
+
+@dataclass(frozen=True)
+class Style:
+    """Font scale, text thickness, line widths and dot radius for an image ``width`` pixels wide.
+
+    Sized for KITTI's 1242-px images at ``unit = 1`` and scaled linearly (Waymo's 1920-px FRONT
+    images get 1.55×), never below what stays legible on a small image.
+    """
+
+    unit: float
+
+    @classmethod
+    def for_width(cls, width: int) -> Style:
+        return cls(max(float(width) / REFERENCE_WIDTH, 0.45))
+
+    @property
+    def font(self) -> float:
+        return max(0.42, 0.5 * self.unit)
+
+    @property
+    def thickness(self) -> int:
+        return max(1, int(round(self.unit)))
+
+    @property
+    def line(self) -> int:
+        return max(1, int(round(2 * self.unit)))
+
+    @property
+    def thin(self) -> int:
+        return max(1, int(round(self.unit)))
+
+    @property
+    def dot(self) -> int:
+        return max(2, int(round(2 * self.unit)))
+
+    @property
+    def line_height(self) -> int:
+        return text_size("Ag", self.font, self.thickness)[1] + text_size("Ag", self.font, self.thickness)[2] + 4
+
+
+def wrap_segments(segments: Sequence[str], width: int, scale: float, thickness: int, sep: str = " | ") -> list[str]:
+    """Join ``segments`` with ``sep`` into lines no wider than ``width`` px (a segment too long alone is cut)."""
+    lines: list[str] = []
+    cur = ""
+    for seg in segments:
+        cand = seg if not cur else cur + sep + seg
+        if text_size(cand, scale, thickness)[0] <= width:
+            cur = cand
+            continue
+        if cur:
+            lines.append(cur)
+        cur = seg
+        while text_size(cur, scale, thickness)[0] > width and len(cur) > 4:
+            cur = cur[:-2]
+            if text_size(cur + "…", scale, thickness)[0] <= width:
+                cur = cur + "…"
+                break
+    if cur:
+        lines.append(cur)
+    return lines
+
+
+def header_bar(width: int, lines: Sequence[str | Sequence[str]], style: Style | None = None) -> np.ndarray:
+    """A dark bar with ``lines`` of text; a line given as a list of segments is wrapped at ``" | "``
+    so that nothing is clipped at the right edge."""
+    style = style or Style.for_width(width)
+    margin = max(6, int(6 * style.unit))
+    out_lines: list[str] = []
+    for line in lines:
+        segs = [line] if isinstance(line, str) else list(line)
+        out_lines += wrap_segments(segs, width - 2 * margin, style.font, style.thickness)
+    lh = style.line_height
+    bar = np.full((lh * len(out_lines) + margin, width, 3), 32, np.uint8)
+    for i, line in enumerate(out_lines):
+        asc = text_size(line, style.font, style.thickness)[1]
+        put_text(bar, line, (margin, margin // 2 + asc + i * lh), (235, 235, 235), style.font, style.thickness,
+                 halo=False)  # fmt: skip
     return bar
+
+
+def rects_overlap(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Axis-aligned rectangles ``(x1, y1, x2, y2)`` (inclusive-exclusive) overlap."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def place_labels(
+    anchors: np.ndarray, sizes: np.ndarray, image_size: tuple[int, int], gap: int = 2
+) -> np.ndarray:
+    """Non-overlapping positions for text labels, each as near its anchor as possible.
+
+    Args:
+        anchors: ``[K, 4]`` boxes (x1, y1, x2, y2) the labels belong to (e.g. the projected 3D box).
+        sizes: ``[K, 2]`` label (width, height) in pixels. image_size: ``(width, height)``.
+    Returns:
+        ``[K, 4]`` label rectangles (x1, y1, x2, y2), pairwise disjoint and inside the image where
+        the image is large enough. Labels are placed in the given order (put the most important
+        first): above the anchor's top-left, below its bottom-left, then stepping upwards and
+        downwards in label-height steps, then sideways; a label that lands away from its anchor
+        should get a leader line (:func:`label_leader`).
+    """
+    W, H = image_size
+    placed: list[np.ndarray] = []
+    out = np.zeros((len(anchors), 4))
+    for k, ((ax1, ay1, _ax2, ay2), (w, h)) in enumerate(zip(np.asarray(anchors, float), np.asarray(sizes, float))):
+        x0 = float(np.clip(ax1, 0, max(W - w, 0)))
+        step = h + gap
+        cands = [(x0, ay1 - gap - h), (x0, ay2 + gap)]
+        for i in range(1, 40):
+            cands += [(x0, ay1 - gap - h - i * step), (x0, ay2 + gap + i * step)]
+        for i in range(1, 12):
+            for dy in (ay1 - gap - h, ay2 + gap):
+                cands += [(x0 + i * w / 2, dy), (x0 - i * w / 2, dy)]
+        best = None
+        for cx, cy in cands:
+            cx = float(np.clip(cx, 0, max(W - w, 0)))
+            cy = float(np.clip(cy, 0, max(H - h, 0)))
+            r = np.array([cx, cy, cx + w, cy + h])
+            if not any(rects_overlap(r, p) for p in placed):
+                best = r
+                break
+        if best is None:  # nowhere free: keep the first candidate (only in very crowded pictures)
+            cx, cy = cands[0]
+            best = np.array([cx, max(cy, 0), cx + w, max(cy, 0) + h])
+        placed.append(best)
+        out[k] = best
+    return out
+
+
+def label_leader(label: Sequence[float], anchor: Sequence[float]) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """A leader line from a label rectangle to its anchor box, or None when they touch."""
+    lx1, ly1, lx2, ly2 = label
+    ax1, ay1, ax2, ay2 = anchor
+    if lx1 <= ax2 + 1 and ax1 <= lx2 + 1 and ly1 <= ay2 + 3 and ay1 <= ly2 + 3:
+        return None
+    # from the label edge nearest the anchor to the nearest point of the anchor box
+    py = ly2 if ly2 < ay1 else (ly1 if ly1 > ay2 else (ly1 + ly2) / 2)
+    px = float(np.clip((ax1 + ax2) / 2, lx1, lx2))
+    qx = float(np.clip(px, ax1, ax2))
+    qy = float(np.clip(py, ay1, ay2))
+    return (int(round(px)), int(round(py))), (int(round(qx)), int(round(qy)))
+
+
+def draw_labels(
+    image: np.ndarray, labels: Sequence[str], anchors: np.ndarray, colours: Sequence[Sequence[int]], style: Style
+) -> np.ndarray:
+    """Draw ``labels`` near their ``anchors [K, 4]`` without overlap (:func:`place_labels`), with
+    leader lines for those that had to move away."""
+    out = image.copy()
+    if not len(labels):
+        return out
+    sizes = np.array([text_size(t, style.font, style.thickness)[:2] for t in labels], float)
+    sizes[:, 1] += np.array([text_size(t, style.font, style.thickness)[2] for t in labels])
+    rects = place_labels(np.asarray(anchors, float), sizes, (out.shape[1], out.shape[0]))
+    for r, a, col in zip(rects, anchors, colours):
+        col = tuple(int(c) for c in col)
+        lead = label_leader(r, a)
+        if lead is not None:
+            cv2.line(out, lead[0], lead[1], (0, 0, 0), style.thin + 2, cv2.LINE_AA)
+            cv2.line(out, lead[0], lead[1], col, style.thin, cv2.LINE_AA)
+    for t, r, col in zip(labels, rects, colours):
+        asc = text_size(t, style.font, style.thickness)[1]
+        put_text(out, t, (int(r[0]) + halo_width(style.thickness), int(r[1]) + asc), col, style.font, style.thickness)
+    return out
 
 
 class BevCanvas:
     """Bird's-eye view of the rectified camera frame: x right, z forward (up in the picture).
 
-    ``x_range`` / ``z_range`` in metres, ``scale`` pixels per metre.
+    ``x_range`` / ``z_range`` in metres, ``scale`` pixels per metre, text and lines sized by
+    ``style``. Box labels are collected and placed without overlap by :meth:`finish`.
     """
 
-    def __init__(self, x_range=(-30.0, 30.0), z_range=(0.0, 70.0), scale: float = 8.0) -> None:
+    def __init__(
+        self, x_range=(-30.0, 30.0), z_range=(0.0, 70.0), scale: float = 8.0, style: Style | None = None
+    ) -> None:
         self.x_range, self.z_range, self.scale = x_range, z_range, scale
+        self.style = style or Style(1.0)
         self.width = int(round((x_range[1] - x_range[0]) * scale))
         self.height = int(round((z_range[1] - z_range[0]) * scale))
         self.image = np.full((self.height, self.width, 3), 18, np.uint8)
+        self._labels: list[tuple[str, np.ndarray, tuple[int, int, int]]] = []
+        small = self.style.font * 0.8
         for d in range(10, int(z_range[1]) + 1, 10):  # range rings every 10 m
-            cv2.circle(self.image, self.to_px(np.array([[0.0, 0.0]]))[0].tolist(), int(d * scale), (55, 55, 55), 1)
-            put_text(
-                self.image, f"{d} m", (self.width // 2 + 4, self.height - int(d * scale) - 3), (120, 120, 120), 0.35
-            )
+            cv2.circle(self.image, self.to_px(np.array([[0.0, 0.0]]))[0].tolist(), int(d * scale), (55, 55, 55),
+                       self.style.thin)  # fmt: skip
+            put_text(self.image, f"{d} m", (self.width // 2 + 4, self.height - int(d * scale) - 3), (120, 120, 120),
+                     small, self.style.thin)  # fmt: skip
 
     def to_px(self, xz: np.ndarray) -> np.ndarray:
         """``[M, 2]`` (x, z) metres → integer pixel (col, row)."""
@@ -184,4 +375,15 @@ class BevCanvas:
         a, b = self.to_px(np.stack([centre, front]))
         cv2.line(self.image, tuple(a), tuple(b), col, thickness, cv2.LINE_AA)
         if label:
-            put_text(self.image, label, (int(foot[:, 0].max()) + 3, int(foot[:, 1].min()) + 8), col, 0.35)
+            rect = np.array([foot[:, 0].min(), foot[:, 1].min(), foot[:, 0].max(), foot[:, 1].max()], float)
+            self._labels.append((label, rect, col))
+
+    def finish(self) -> np.ndarray:
+        """The canvas with the collected box labels drawn (nearest box first, no overlaps)."""
+        if not self._labels:
+            return self.image
+        order = sorted(range(len(self._labels)), key=lambda k: -self._labels[k][1][3])  # largest row = nearest
+        labs = [self._labels[k] for k in order]
+        style = Style(self.style.unit * 0.8)
+        return draw_labels(self.image, [t for t, _, _ in labs], np.stack([r for _, r, _ in labs]),
+                           [c for _, _, c in labs], style)  # fmt: skip

@@ -22,10 +22,13 @@ from monojsg.geometry import KittiObjects, noc_to_camera, project_box_corners
 from monojsg.schema import FrameRecord, rle_to_mask
 
 from .draw import (
+    NEAR_PLANE,
     PRED_COLOUR,
     BevCanvas,
+    Style,
     class_colour,
     draw_box3d,
+    draw_labels,
     draw_points,
     header_bar,
     noc_to_rgb,
@@ -56,10 +59,17 @@ def render_frame(
     predictions: KittiObjects | None = None,
     classes: Sequence[str] | None = None,
     bev: BevCanvas | None = None,
+    hidden_predictions: int = 0,
 ) -> np.ndarray:
-    """Compose the sanity picture of one frame; returns BGR ``uint8``."""
+    """Compose the sanity picture of one frame; returns BGR ``uint8``.
+
+    Text, line widths and dots scale with the image width (:class:`~.draw.Style`); labels are
+    placed without overlap (nearest object first) with leader lines where they had to move.
+    ``hidden_predictions`` (predictions dropped by a score threshold) is named in the header.
+    """
     img = decode_image(record)
     h, w = img.shape[:2]
+    style = Style.for_width(w)
     P2 = np.asarray(record.P2, dtype=np.float64).reshape(3, 4)
     objs = record.objects()
     sel = _selected(record, classes)
@@ -69,52 +79,79 @@ def render_frame(
     noc_idx = np.asarray(record.noc_obj_index, dtype=np.int64)
     keep_noc = np.isin(noc_idx, sel)
     panel_a = (img.astype(np.float32) * 0.35).astype(np.uint8)
-    panel_a = draw_points(panel_a, record.noc_uv[keep_noc], noc_to_rgb(record.noc_xyz[keep_noc]), radius=2)
+    panel_a = draw_points(panel_a, record.noc_uv[keep_noc], noc_to_rgb(record.noc_xyz[keep_noc]), radius=style.dot)
 
-    # (b) masks + boxes (+ predictions)
+    # (b) masks + boxes (+ predictions), then every label at once, placed without overlap
     masks = [rle_to_mask(record.obj_mask_rle[i], h, w) for i in sel]
     panel_b = overlay_masks(img, masks, palette[sel])
+    labels: list[tuple[float, str, np.ndarray, tuple[int, int, int]]] = []  # (priority, text, anchor, colour)
     if len(sel):
         uv, z = project_box_corners(objs.location[sel], objs.dims_hwl[sel], objs.rotation_y[sel], P2)
         for j, i in enumerate(sel):
-            label = f"{objs.cls[i]} {objs.location[i, 2]:.1f}m n={int(record.obj_num_noc[i])}"
-            panel_b = draw_box3d(panel_b, uv[j], z[j], class_colour(objs.cls[i]), 2, label)
+            col = class_colour(objs.cls[i])
+            panel_b = draw_box3d(panel_b, uv[j], z[j], col, style.line)
+            anchor = _anchor(uv[j], z[j], w, h)
+            if anchor is not None:
+                text = f"#{i} {objs.cls[i]} {objs.location[i, 2]:.1f}m n={int(record.obj_num_noc[i])}"
+                labels.append((float(objs.location[i, 2]), text, anchor, col))
     if predictions is not None and len(predictions):
         puv, pz = project_box_corners(predictions.location, predictions.dims_hwl, predictions.rotation_y, P2)
         for j in range(len(predictions)):
-            lab = f"{predictions.cls[j]} {predictions.score[j]:.2f}" if np.isfinite(predictions.score[j]) else None
-            panel_b = draw_box3d(panel_b, puv[j], pz[j], PRED_COLOUR, 1, lab)
+            panel_b = draw_box3d(panel_b, puv[j], pz[j], PRED_COLOUR, style.thin)
+            anchor = _anchor(puv[j], pz[j], w, h)
+            if anchor is not None and np.isfinite(predictions.score[j]):
+                text = f"{predictions.cls[j]} {predictions.score[j]:.2f}"
+                labels.append((1e6 + float(predictions.location[j, 2]), text, anchor, PRED_COLOUR))
+    labels.sort(key=lambda t: t[0])
+    panel_b = draw_labels(panel_b, [t for _, t, _, _ in labels], np.array([a for _, _, a, _ in labels]).reshape(-1, 4),
+                          [c for _, _, _, c in labels], style)  # fmt: skip
 
     # (c) bird's-eye view
-    canvas = bev or BevCanvas(scale=max(2.0, 2 * h / 70.0))
+    canvas = bev or BevCanvas(scale=max(2.0, 2 * h / 70.0), style=style)
     if record.lidar_xyz is not None and len(record.lidar_xyz):
-        canvas.points(np.asarray(record.lidar_xyz)[:, [0, 2]], np.array([150, 150, 150], np.uint8))
+        canvas.points(np.asarray(record.lidar_xyz)[:, [0, 2]], np.array([150, 150, 150], np.uint8),
+                      max(1, style.dot - 1))  # fmt: skip
     if keep_noc.any():
-        canvas.points(_noc_cam_xz(record, keep_noc), palette[noc_idx[keep_noc]], 2)
+        canvas.points(_noc_cam_xz(record, keep_noc), palette[noc_idx[keep_noc]], style.dot)
     if len(sel):
         corners = objs[sel].corners()
         for j, i in enumerate(sel):
-            canvas.box(corners[j], class_colour(objs.cls[i]), 2, str(objs.cls[i]))
+            canvas.box(corners[j], class_colour(objs.cls[i]), style.line, f"#{i} {objs.cls[i]}")
     if predictions is not None and len(predictions):
         for c in predictions.corners():
-            canvas.box(c, PRED_COLOUR, 1)
+            canvas.box(c, PRED_COLOUR, style.thin)
+    bev_full = canvas.finish()
     bev_img = cv2.resize(
-        canvas.image, (int(round(canvas.width * 2 * h / canvas.height)), 2 * h), interpolation=cv2.INTER_AREA
+        bev_full, (int(round(canvas.width * 2 * h / canvas.height)), 2 * h), interpolation=cv2.INTER_AREA
     )
 
     counts = Counter(str(c) for c in np.asarray(record.obj_class)[sel])
     count_txt = ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "no objects"
     left = np.concatenate([panel_a, panel_b], axis=0)
     body = np.concatenate([left, bev_img], axis=1)
-    legend = "top: NOC samples, colour = NOC (x, y, z) -> (R, G, B) | middle: visible masks + 3D boxes (X = front face)"
+    first = [f"{record.dataset} {record.split} frame {record.frame_id}", count_txt, f"NOC samples {int(keep_noc.sum())}"]
     if predictions is not None:
-        legend += ", amber = predictions"
-    header = header_bar(
-        body.shape[1],
-        [f"{record.dataset} {record.split} frame {record.frame_id} | {count_txt} | NOC samples {int(keep_noc.sum())}",
-         legend + " | right: bird's-eye view (lidar grey, NOC by object)"],
-    )  # fmt: skip
+        first.append(f"{len(predictions)} predictions drawn (amber)")
+        if hidden_predictions:
+            first.append(f"{hidden_predictions} below the score threshold hidden")
+    legend = ["top: NOC samples, colour = NOC (x, y, z) -> (R, G, B)",
+              "middle: visible masks + 3D boxes (X = front face), labels #object class depth n=NOC samples",
+              "right: bird's-eye view (lidar grey, NOC by object)"]  # fmt: skip
+    header = header_bar(body.shape[1], [first, legend], style)
     return np.concatenate([header, body], axis=0)
+
+
+def _anchor(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray | None:
+    """Image-clipped extent ``[4]`` of a projected box's corners in front of the camera (None if none)."""
+    ok = (z > NEAR_PLANE) & np.isfinite(uv).all(-1)
+    if not ok.any():
+        return None
+    p = uv[ok]
+    x1, y1 = np.clip(p.min(0), 0, [w - 1, h - 1])
+    x2, y2 = np.clip(p.max(0), 0, [w - 1, h - 1])
+    if x2 <= x1 and (p[:, 0].max() < 0 or p[:, 0].min() > w - 1):
+        return None
+    return np.array([x1, y1, x2, y2], float)
 
 
 def _noc_cam_xz(record: FrameRecord, keep: np.ndarray) -> np.ndarray:
