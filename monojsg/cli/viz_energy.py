@@ -49,6 +49,10 @@ def run(args: argparse.Namespace) -> int:
     for i in idx:
         rec = reader[i]
         curves = frame_energy_curves(rec, deltas, args.classes, args.min_samples)
+        if not curves:
+            of = f" of class {', '.join(args.classes)}" if args.classes else ""
+            print(f"{rec.frame_id}: no object{of} with ≥ {args.min_samples} NOC samples; nothing written")
+            continue
         stem = rec.frame_id.replace("/", "_")
         path = plot_energy_curves(
             curves, f"{rec.dataset} frame {rec.frame_id}: GT geometric energy", out / f"energy_{stem}.png"
@@ -61,5 +65,5 @@ def run(args: argparse.Namespace) -> int:
     if summary:
         worst = max(abs(s["argmin_delta_m"]) for s in summary)
         print(f"{len(summary)} objects; largest |argmin dz| = {worst:.3f} m (step {deltas[1] - deltas[0]:.3f} m)")
-    (out / "energy_summary.json").write_text(json.dumps(summary, indent=1))
+        (out / "energy_summary.json").write_text(json.dumps(summary, indent=1))
     return 0

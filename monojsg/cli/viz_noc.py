@@ -22,6 +22,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --sample")
     p.add_argument("--out-dir", required=True, help="folder for the PNG (and 3D) files")
     p.add_argument("--pred-dir", help="KITTI result folder (<frame_id>.txt) to overlay")
+    p.add_argument(
+        "--score-threshold",
+        type=float,
+        default=0.3,
+        help="hide --pred-dir predictions scoring below this (the header says how many were hidden); 0 shows all",
+    )
     p.add_argument("--class", dest="classes", nargs="+", help="only draw these classes (e.g. Car Pedestrian)")
     p.add_argument("--grid", help="also write a contact sheet RxC (e.g. 3x2) of the drawn frames")
     p.add_argument("--export-3d", action="store_true", help="also write <id>_points.ply, <id>_boxes.ply and <id>.glb")
@@ -48,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     pictures, written = [], []
+    hidden_total = 0
     for i in tqdm(idx, desc="viz noc", unit="frame", disable=len(idx) < 3):
         rec = reader[i]
         pred = None
@@ -60,7 +67,13 @@ def run(args: argparse.Namespace) -> int:
                 return 2
             if pred is not None and args.classes:
                 pred = pred[[c in args.classes for c in pred.cls]]
-        pic = render_frame(rec, pred, args.classes)
+        hidden = 0
+        if pred is not None and len(pred):
+            keep = ~(pred.score < args.score_threshold)  # a result file without scores (NaN) is shown whole
+            hidden = int((~keep).sum())
+            pred = pred[keep]
+            hidden_total += hidden
+        pic = render_frame(rec, pred, args.classes, hidden_predictions=hidden)
         stem = rec.frame_id.replace("/", "_")
         path = out / f"noc_{stem}.png"
         cv2.imwrite(str(path), pic, [cv2.IMWRITE_PNG_COMPRESSION, 6])
@@ -81,4 +94,6 @@ def run(args: argparse.Namespace) -> int:
         written.append(path)
     for p in written:
         print(p)
+    if args.pred_dir:
+        print(f"predictions below --score-threshold {args.score_threshold:g} hidden: {hidden_total}")
     return 0

@@ -94,10 +94,15 @@ def plot_energy_curves(curves: list[dict], title: str, out_path: str | Path, col
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = max(len(curves), 1)
+    import textwrap
+
+    if not curves:
+        raise ValueError(f"no energy curves to plot for {title!r}")
+    n = len(curves)
     cols = min(cols, n)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.5 * rows), squeeze=False, dpi=90)
+    width = max(3.2 * cols, 4.8)
+    fig, axes = plt.subplots(rows, cols, figsize=(width, 2.5 * rows + 0.4), squeeze=False, dpi=90)
     for ax in axes.ravel()[len(curves) :]:
         ax.axis("off")
     for ax, c in zip(axes.ravel(), curves):
@@ -112,7 +117,7 @@ def plot_energy_curves(curves: list[dict], title: str, out_path: str | Path, col
         ax.tick_params(labelsize=6)
     if curves:
         axes.ravel()[0].legend(fontsize=6, loc="upper center")
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle("\n".join(textwrap.wrap(title, int(width * 12))), fontsize=9)  # ≈ 12 characters per inch
     fig.tight_layout()
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
