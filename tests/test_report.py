@@ -273,25 +273,6 @@ _MEM_SCRIPT = textwrap.dedent(
 )
 
 
-def _repeat_shards(src: Path, dst: Path, copies: int) -> Path:
-    """``copies`` × the frames of ``src`` (new frame ids), one shard per copy, row groups as in src."""
-    from monojsg.schema import Manifest, ShardEntry, sha256_file
-
-    man = Manifest.read(src)
-    dst.mkdir()
-    pf = pq.ParquetFile(src / man.shards[0].file)
-    table = pf.read()
-    entries = []
-    for c in range(copies):
-        ids = [f"{f}_r{c:03d}" for f in table.column("frame_id").to_pylist()]
-        t = table.set_column(table.schema.get_field_index("frame_id"), "frame_id", pa.array(ids, pa.string()))
-        name = f"rep-{c:05d}.parquet"
-        pq.write_table(t.replace_schema_metadata(table.schema.metadata), dst / name, row_group_size=4)
-        entries.append(ShardEntry(name, ids, len(ids), sha256_file(dst / name)))
-    Manifest(man.dataset, man.split, man.config, man.code_version, entries).write(dst)
-    return dst
-
-
 def _peak(shards: Path, out: Path) -> dict:
     res = subprocess.run([sys.executable, "-c", _MEM_SCRIPT, str(shards), str(out)], capture_output=True, text=True,
                          check=True)  # fmt: skip
@@ -299,15 +280,19 @@ def _peak(shards: Path, out: Path) -> dict:
 
 
 def test_memory_flat_at_ten_times_the_data(synth_shards, tmp_path):
-    small = _repeat_shards(synth_shards, tmp_path / "x1", 4)
-    big = _repeat_shards(synth_shards, tmp_path / "x10", 40)
+    from monojsg.report.bench import repeat_shard_set
+
+    small = repeat_shard_set(synth_shards, tmp_path / "x1", 20, frames_per_shard=8, row_group_frames=4)
+    big = repeat_shard_set(synth_shards, tmp_path / "x10", 200, frames_per_shard=8, row_group_frames=4)
     assert len(ShardReader(big)) == 10 * len(ShardReader(small))
     p1 = _peak(small, tmp_path / "r1")
     p10 = _peak(big, tmp_path / "r10")
     assert pq.read_metadata(tmp_path / "r10" / "objects.parquet").num_rows == 10 * pq.read_metadata(
         tmp_path / "r1" / "objects.parquet").num_rows  # fmt: skip
-    for key in ("python_peak", "arrow_peak"):  # flat: +25 % (and 2 MB of slack for allocator noise) at 10×
-        assert p10[key] <= 1.25 * p1[key] + 2e6, (key, p1, p10)
+    # flat: at most 1 MB more at 10× (measured: +0.13 MB Python, +0.19 MB Arrow on ≈ 22 / 5 MB peaks; keeping
+    # as much as one row group (≈ 1.2 MB of lidar here) or ~10 % of the objects' rows per frame would fail)
+    for key in ("python_peak", "arrow_peak"):
+        assert p10[key] - p1[key] <= 1e6, (key, p1, p10)
 
 
 # --- the page in headless Chromium -------------------------------------------------------------

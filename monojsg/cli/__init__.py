@@ -42,6 +42,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("bench", "eval-kitti"): "monojsg.cli.bench_eval_kitti",
     ("bench", "eval-waymo"): "monojsg.cli.bench_eval_waymo",
     ("bench", "preprocess-waymo"): "monojsg.cli.bench_preprocess_waymo",
+    ("bench", "report"): "monojsg.cli.bench_report",
 }
 
 GROUP_HELP = {

@@ -392,21 +392,18 @@ def row_group_tables(
 
 
 def _count_in_boxes(points: np.ndarray, location: np.ndarray, dims: np.ndarray, ry: np.ndarray) -> np.ndarray:
-    """Points ``[L, 3]`` inside each of ``K`` boxes ``[K]``: a cheap radius pre-filter, then the exact test."""
+    """Points ``[L, 3]`` inside each of ``K`` boxes → ``[K]``: an (x, z) pre-filter to the boxes' extent
+    (half a diagonal around each centre bounds every inside point), then the exact test in one call."""
     centre = gravity_centre(location, dims)
-    radius = np.linalg.norm(dims, axis=-1) / 2 + 1e-6  # half the box diagonal bounds every inside point
-    out = np.zeros(len(location), np.int64)
+    radius = np.linalg.norm(dims, axis=-1) / 2 + 1e-6
     lo = (centre - radius[:, None]).min(0)
     hi = (centre + radius[:, None]).max(0)
-    near = points[((points >= lo) & (points <= hi)).all(-1)]
+    x, z = points[:, 0], points[:, 2]
+    near = points[(x >= lo[0]) & (x <= hi[0]) & (z >= lo[2]) & (z <= hi[2])]
     if not len(near):
-        return out
-    for j in range(len(location)):
-        cand = near[(np.abs(near - centre[j]) <= radius[j]).all(-1)]
-        if len(cand):
-            _, inside = points_in_boxes(cand, location[j : j + 1], dims[j : j + 1], ry[j : j + 1])
-            out[j] = int(inside.sum())
-    return out
+        return np.zeros(len(location), np.int64)
+    _, inside = points_in_boxes(near, location, dims, ry)
+    return inside.sum(1).astype(np.int64)
 
 
 def skipped_frames_table(skipped: list[dict], start_index: int) -> pa.Table:

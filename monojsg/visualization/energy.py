@@ -92,9 +92,9 @@ def plot_energy_curves(curves: list[dict], title: str, out_path: str | Path, col
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     import textwrap
+
+    import matplotlib.pyplot as plt
 
     if not curves:
         raise ValueError(f"no energy curves to plot for {title!r}")
