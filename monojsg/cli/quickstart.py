@@ -1,10 +1,12 @@
 """``monojsg quickstart``: the main job on the embedded default, end to end, in minutes on a CPU.
 
 Generates a small synthetic KITTI-format dataset, preprocesses it into shards, writes sanity
-pictures, trains the detector briefly, trains the refinement briefly, writes refined and unrefined
-KITTI results and evaluates them. Every stage is an ordinary ``monojsg`` command, printed before it
-runs, so a user can re-run or change any of them; a stage whose command is not part of this
-installation is skipped with a note.
+pictures and a report of the supervision, trains the detector briefly, trains the refinement
+briefly, writes refined and unrefined KITTI results and evaluates them, together with the ground
+truth fed back as predictions on the same frames (the sanity reference). Every stage is an ordinary
+``monojsg`` command, printed before it runs, so a user can re-run or change any of them; a stage
+whose command is not part of this installation is skipped with a note. It ends with a verdict:
+each stage's status, where the pictures and the report are, and what the AP means.
 """
 
 from __future__ import annotations
@@ -86,13 +88,88 @@ def run(args: argparse.Namespace) -> int:
         ("viz", "energy"),
         ["viz", "energy", str(shards / "val"), "--sample", "2", "--class", "Car", "--out-dir", str(out / "viz")],
     )
+    stage(
+        "3c. report of the supervision (tables, coverage, galleries)",
+        ("report", None),
+        ["report", str(shards / "train"), "--compare", str(shards / "val"), "--names", "train", "val",
+         "--out-dir", str(out / "report"), "--no-progress"],
+    )  # fmt: skip
     if not args.skip_training:
         _training_stages(args, out, shards, kitti, stage)
 
-    print(f"\n== quick start finished in {time.perf_counter() - t0:.0f} s; outputs under {out}/")
-    for name, status, dt in log:
-        print(f"  {name:<48} {status:<18} {dt:7.1f} s")
+    print(verdict(log, out, time.perf_counter() - t0, args.train_iters, args.frames))
     return 0
+
+
+#: The AP the verdict quotes: KITTI's leaderboard setting.
+VERDICT_KEY = ("Car", "3d", "moderate", "R40", "strict")
+
+
+def _ap(path, key=VERDICT_KEY) -> tuple[float | None, int | None]:
+    """``(AP, number of GT at that difficulty)`` from an ``eval kitti --json`` file (None where absent)."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        return None, None
+    cls, metric, diff, mode, overlap = key
+    try:
+        data = json.loads(p.read_text())
+        return data["flat"][f"{cls}_{metric}_{diff}_{mode}_{overlap}"], int(data["results"][cls]["num_gt"][diff])
+    except (KeyError, ValueError, TypeError):
+        return None, None
+
+
+def r40_ceiling(num_gt: int) -> float:
+    """The largest AP|R40 the devkit can give with ``num_gt`` ground truths: it stores one precision per
+    recall threshold it reaches, at most one per true positive, and averages positions 1…40, so a
+    perfect detector scores ``100 · (min(num_gt, 41) − 1) / 40`` (100 from 41 GT on)."""
+    return 100.0 * (min(max(num_gt, 1), 41) - 1) / 40.0
+
+
+def verdict(log: list[tuple[str, str, float]], out, elapsed_s: float, train_iters: int, frames: int) -> str:
+    """The quick start's closing summary: every stage's status and time, where the pictures and the report
+    are, and the AP of the refined / unrefined results beside the ground truth fed back as predictions."""
+    from pathlib import Path
+
+    out = Path(out)
+    failed = [n for n, st, _ in log if st not in ("ok", "skipped")]
+    lines = [f"\n== quick start {'FAILED' if failed else 'finished'} in {elapsed_s:.0f} s; outputs under {out}/"]
+    for name, status, dt in log:
+        lines.append(f"  {name:<60} {status:<18} {dt:7.1f} s")
+    if (out / "viz").is_dir():
+        lines.append(f"pictures: {out / 'viz'}/ (noc_grid.png: NOC, masks and boxes of 4 val frames; energy_*.png)")
+    if (out / "report" / "index.html").is_file():
+        lines.append(f"report:   {out / 'report' / 'index.html'} (open in a browser; tables: objects.parquet, "
+                     "frames.parquet)")  # fmt: skip
+    results = out / "results"
+    evals = {tag: _ap(results / f"eval_{tag}.json") for tag in ("refined", "proposals", "gt")}
+    aps = {tag: v for tag, (v, _) in evals.items()}
+    if any(v is not None for v in aps.values()):
+        cls, metric, diff, mode, overlap = VERDICT_KEY
+        lines.append(f"{cls} {metric.upper()} AP|{mode} ({diff}, {overlap} IoU 0.7) on the val frames:")
+        names = {"refined": "refined (stage 2)", "proposals": "proposals (stage 1, --no-refine)",
+                 "gt": "ground truth fed back as predictions (sanity reference)"}  # fmt: skip
+        for tag, v in aps.items():
+            if v is not None:
+                lines.append(f"  {names[tag]:<58} {v:6.2f}")
+        lines.append(
+            f"  AP near 0 is expected here: {train_iters} stage-1 iterations on {frames} synthetic scenes "
+            "demonstrate the pipeline, they do not train a detector (docs/training.md has real schedules)."
+        )
+        gt, n_gt = evals["gt"]
+        if gt is not None:
+            ceiling = r40_ceiling(n_gt or 0)
+            cap = "" if ceiling == 100.0 else f" (the devkit's ceiling with {n_gt} {diff} GT)"
+            if gt < ceiling - 0.5:
+                lines.append(f"  WARNING: the ground truth scores {gt:.2f}, not {ceiling:.2f}{cap}: "
+                             "the evaluation or the labels are off.")  # fmt: skip
+            else:
+                lines.append(f"  The ground truth scores {ceiling:.2f}{cap}, so the evaluation path is sound; "
+                             f"full tables: {results}/eval_*.json")  # fmt: skip
+    lines.append("verdict: " + ("FAILED at " + failed[0] if failed else "every stage ran"))
+    return "\n".join(lines)
 
 
 def _training_stages(args, out, shards, kitti, stage) -> None:
@@ -120,6 +197,15 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
              f"model.init_from={stage1 / 'last.pt'}"],
         )  # fmt: skip
     ckpt = stage2 / "last.pt" if (stage2 / "last.pt").exists() else stage1 / "last.pt"
+    val_ids = kitti / "ImageSets" / "val.txt"
+    gt_pred = out / "results" / "gt_as_predictions"
+    _write_gt_as_predictions(kitti / "training" / "label_2", val_ids, gt_pred)
+    stage(
+        "7c. KITTI evaluation of the GT fed back as predictions (reference)",
+        ("eval", "kitti"),
+        ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(gt_pred), "--ids",
+         str(val_ids), "--quiet", "--json", str(out / "results" / "eval_gt.json")],
+    )  # fmt: skip
     for tag, extra in (("refined", []), ("proposals", ["--no-refine"])):
         res = out / "results" / tag
         if stage(f"6. inference on val ({tag})", ("infer", None),
@@ -129,8 +215,27 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
                 f"7. KITTI evaluation ({tag})",
                 ("eval", "kitti"),
                 ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(res),
-                 "--ids", str(kitti / "ImageSets" / "val.txt"), "--json", str(out / "results" / f"eval_{tag}.json")],
+                 "--ids", str(val_ids), "--quiet", "--json", str(out / "results" / f"eval_{tag}.json")],
             )  # fmt: skip
+
+
+def _write_gt_as_predictions(label_dir, ids_file, out_dir) -> None:
+    """The val labels as KITTI result files (DontCare dropped): the evaluation's sanity reference.
+
+    Scores are distinct (1, 0.9999, 0.9998, … in file order) so that no two detections tie at a
+    recall threshold of the devkit."""
+    import numpy as np
+
+    from monojsg.geometry import read_kitti_label, read_split_file, write_kitti_label
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    k = 0
+    for fid in read_split_file(ids_file):
+        objs = read_kitti_label(label_dir / f"{fid}.txt")
+        objs = objs[np.asarray([c != "DontCare" for c in objs.cls], bool)]
+        objs.score = np.maximum(1.0 - 1e-4 * (k + np.arange(len(objs))), 0.01)
+        k += len(objs)
+        write_kitti_label(out_dir / f"{fid}.txt", objs, with_score=True)
 
 
 def _resume(work_dir) -> list[str]:
