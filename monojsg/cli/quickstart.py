@@ -50,14 +50,22 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     log: list[tuple[str, str, float]] = []
 
-    def stage(name: str, key: tuple[str, str | None], argv: list[str]) -> bool:
+    def stage(name: str, key: tuple[str, str | None], argv: list[str], output: Path | None = None) -> bool:
+        """Run one command; with ``output`` its printed output goes to that file instead of the terminal."""
+        import contextlib
+
         if key not in available:
             print(f"\n== {name}: skipped ('monojsg {' '.join(k for k in key if k)}' is not available)")
             log.append((name, "skipped", 0.0))
             return False
-        print(f"\n== {name}\n$ monojsg {shlex.join(argv)}", flush=True)
+        print(f"\n== {name}\n$ monojsg {shlex.join(argv)}" + (f" > {output}" if output else ""), flush=True)
         t = time.perf_counter()
-        rc = main(argv)
+        if output is None:
+            rc = main(argv)
+        else:
+            output.parent.mkdir(parents=True, exist_ok=True)
+            with open(output, "w") as f, contextlib.redirect_stdout(f):
+                rc = main(argv)
         dt = time.perf_counter() - t
         log.append((name, "ok" if rc == 0 else f"failed (exit {rc})", dt))
         if rc != 0:
@@ -156,7 +164,7 @@ def verdict(log: list[tuple[str, str, float]], out, elapsed_s: float, train_iter
                 lines.append(f"  {names[tag]:<58} {v:6.2f}")
         lines.append(
             f"  AP near 0 is expected here: {train_iters} stage-1 iterations on {frames} synthetic scenes "
-            "demonstrate the pipeline, they do not train a detector (docs/training.md has real schedules)."
+            "demonstrate the pipeline, they do not train a detector (configs of real runs: docs/training.md)."
         )
         gt, n_gt = evals["gt"]
         if gt is not None:
@@ -167,7 +175,7 @@ def verdict(log: list[tuple[str, str, float]], out, elapsed_s: float, train_iter
                              "the evaluation or the labels are off.")  # fmt: skip
             else:
                 lines.append(f"  The ground truth scores {ceiling:.2f}{cap}, so the evaluation path is sound; "
-                             f"full tables: {results}/eval_*.json")  # fmt: skip
+                             f"full tables: {results}/eval_*.txt")  # fmt: skip
     lines.append("verdict: " + ("FAILED at " + failed[0] if failed else "every stage ran"))
     return "\n".join(lines)
 
@@ -205,6 +213,7 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
         ("eval", "kitti"),
         ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(gt_pred), "--ids",
          str(val_ids), "--quiet", "--json", str(out / "results" / "eval_gt.json")],
+        output=out / "results" / "eval_gt.txt",
     )  # fmt: skip
     for tag, extra in (("refined", []), ("proposals", ["--no-refine"])):
         res = out / "results" / tag
@@ -216,6 +225,7 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
                 ("eval", "kitti"),
                 ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(res),
                  "--ids", str(val_ids), "--quiet", "--json", str(out / "results" / f"eval_{tag}.json")],
+                output=out / "results" / f"eval_{tag}.txt",
             )  # fmt: skip
 
 
