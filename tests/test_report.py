@@ -398,3 +398,26 @@ def test_report_on_waymo_fixture_shards(tmp_path):
         r.pop("difficulty")
     _assert_tables_equal_reference(objects, ref)
     assert (out / "img" / "coverage.png").is_file() and (out / "img" / "gallery" / "random0_sheet.png").is_file()
+
+
+def test_suspicion_rules():
+    from monojsg.report.tables import suspicion_scores
+
+    cls = np.array(["Car", "Car", "Car", "Car", "DontCare", "Pedestrian"], dtype=object)
+    depth = np.array([10.0, 10.0, 45.0, 12.0, 10.0, 20.0])
+    bh = np.array([80.0, 80.0, 80.0, 60.0, 80.0, 120.0])
+    occ = np.array([0, 0, 0, 0, -1, 0])
+    trunc = np.zeros(6)
+    n = np.array([2, 300, 2, 200, 0, 150])
+    resid = np.array([1e-5, 1e-5, 1e-5, 2.0, np.nan, 1e-5])
+    mask = np.array([3000.0, 3000, 3000, 3000, 0, 200])
+    box = np.array([4000.0, 4000, 4000, 4000, 4000, 4000])
+    s, why = suspicion_scores(cls, depth, bh, occ, trunc, n, resid, mask, box, np.ones(6, bool))
+    assert s[0] >= 1 and "2 NOC for a near (10 m), 80-px object (labelled unoccluded)" == why[0]
+    assert s[1] < 1 and why[1] is None  # well covered
+    assert s[2] < 1  # far: few samples are expected
+    assert s[3] == pytest.approx(4.0) and "residual 2.00 px" in why[3]
+    assert s[4] == 0 and why[4] is None  # DontCare never
+    assert s[5] == pytest.approx(0.3 * 4000 / 200) and "visible mask 5 % of its 2D box" in why[5]
+    s2, _ = suspicion_scores(cls, depth, bh, occ, trunc, n, resid, mask, box, np.zeros(6, bool))
+    assert s2[5] < 1  # Waymo: occlusion not labelled, a small mask is no contradiction

@@ -118,7 +118,9 @@ def plot_noc_vs_depth(sets: Sequence[SetAggregates], path: Path) -> Path:
     classes = ordered_classes(sets) or ["(none)"]
     cols = min(3, len(classes))
     rows = (len(classes) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False, sharex=True)
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False, sharex=True, sharey=True)
     for ax in axes.ravel()[len(classes) :]:
         ax.axis("off")
     for ax, c in zip(axes.ravel(), classes):
@@ -133,6 +135,8 @@ def plot_noc_vs_depth(sets: Sequence[SetAggregates], path: Path) -> Path:
             ax.plot(d, med, color=_colour(c), ls=SET_STYLES[si]["ls"], marker="o", ms=3,
                     label=("median, 10–90 %" if len(sets) == 1 else f"{'AB'[si]}: {s.name}"))  # fmt: skip
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_title(c, fontsize=9)
         ax.set_xlabel("depth (m)", fontsize=8)
         ax.set_ylabel("NOC samples per object", fontsize=8)

@@ -44,13 +44,16 @@ DONTCARE = "DontCare"
 KITTI_DIFFICULTIES = ("easy", "moderate", "hard")
 WAYMO_LEVELS = {1: "LEVEL_1", 2: "LEVEL_2"}
 
-#: Suspicion rule (``docs/report.md``): an object that should be well covered — nearer than
+#: Suspicion rules (``docs/report.md``): an object that should be well covered — nearer than
 #: :data:`NEAR_M`, 2D box at least :data:`LARGE_PX` tall, unoccluded, truncation ≤ 0.3 — with
-#: fewer than :data:`FEW_NOC` samples, or a mean reprojection residual above :data:`RESIDUAL_PX`.
+#: fewer than :data:`FEW_NOC` samples; a mean reprojection residual above :data:`RESIDUAL_PX`;
+#: a KITTI object labelled fully visible whose mask covers under :data:`MASK_SHARE` of its 2D box.
 NEAR_M = 30.0
 LARGE_PX = 40.0
 FEW_NOC = 10
 RESIDUAL_PX = 0.5
+#: A KITTI object labelled fully visible whose visible mask covers less than this share of its 2D box.
+MASK_SHARE = 0.3
 
 OBJECT_SCHEMA = pa.schema(
     [
@@ -195,11 +198,17 @@ def suspicion_scores(
     truncated: np.ndarray,
     num_noc: np.ndarray,
     residual: np.ndarray,
+    mask_area: np.ndarray | None = None,
+    box_area: np.ndarray | None = None,
+    occlusion_labelled: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[str | None]]:
     """``suspicion [N]`` (≥ 1: worth a look; 0 for DontCare) and a reason per object (None below 1).
 
-    ``few`` = ``(FEW_NOC / (num_noc + 1)) · min(box_height / LARGE_PX, 3)`` for near, large,
-    unoccluded, untruncated objects (0 otherwise); ``resid`` = residual / :data:`RESIDUAL_PX`.
+    The largest of: ``few = (FEW_NOC / (num_noc + 1)) · min(box_height / LARGE_PX, 3)`` for near,
+    large, unoccluded, untruncated objects (0 otherwise); ``resid = residual / RESIDUAL_PX``; and,
+    where the occlusion is labelled (KITTI: ``occlusion_labelled``), ``hidden = MASK_SHARE · box_area /
+    mask_area`` for objects labelled fully visible with a 2D box ≥ 25 px tall (a visible mask under
+    :data:`MASK_SHARE` of the 2D box although nothing is said to hide the object).
     """
     expected = (
         (cls != DONTCARE) & (depth > 0) & (depth < NEAR_M) & (box_height >= LARGE_PX)
@@ -207,13 +216,21 @@ def suspicion_scores(
     )  # fmt: skip
     few = np.where(expected, FEW_NOC / (num_noc + 1.0) * np.minimum(box_height / LARGE_PX, 3.0), 0.0)
     res = np.where(np.isfinite(residual), residual, 0.0) / RESIDUAL_PX
-    score = np.where(cls == DONTCARE, 0.0, np.maximum(few, res))
+    hidden = np.zeros(len(cls))
+    if mask_area is not None and box_area is not None and occlusion_labelled is not None:
+        visible = occlusion_labelled & (cls != DONTCARE) & (occluded == 0) & (box_height >= 25) & (truncated <= 0.3)
+        hidden = np.where(visible, MASK_SHARE * box_area / np.maximum(mask_area, 1.0), 0.0)
+    score = np.where(cls == DONTCARE, 0.0, np.maximum(np.maximum(few, res), hidden))
     reasons: list[str | None] = [None] * len(score)
     for i in np.flatnonzero(score >= 1.0):
-        if few[i] >= res[i]:
-            reasons[i] = f"{int(num_noc[i])} NOC for a near ({depth[i]:.0f} m), {box_height[i]:.0f}-px, unoccluded object"
-        else:
+        if res[i] >= max(few[i], hidden[i]):
             reasons[i] = f"mean reprojection residual {residual[i]:.2f} px"
+        elif few[i] >= hidden[i]:
+            occ = "labelled unoccluded" if occlusion_labelled is None or occlusion_labelled[i] else "occlusion unlabelled"
+            reasons[i] = f"{int(num_noc[i])} NOC for a near ({depth[i]:.0f} m), {box_height[i]:.0f}-px object ({occ})"
+        else:
+            share = 100 * mask_area[i] / max(box_area[i], 1.0)
+            reasons[i] = f"visible mask {share:.0f} % of its 2D box, labelled fully visible"
     return score, reasons
 
 
@@ -332,7 +349,8 @@ def row_group_tables(
     depth = loc[:, 2]
     bh = box[:, 3] - box[:, 1]
     bw = box[:, 2] - box[:, 0]
-    score, reasons = suspicion_scores(cls, depth, bh, occl, trunc, num_noc, residual)
+    score, reasons = suspicion_scores(cls, depth, bh, occl, trunc, num_noc, residual, mask_area, bw * bh,
+                                      dataset[row] == "kitti")  # fmt: skip
 
     objects = pa.table(
         {
