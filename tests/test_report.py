@@ -5,6 +5,7 @@ queries of docs/report.md (run with pyarrow), and the real KITTI / Waymo fixture
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -324,7 +325,9 @@ def _chromium() -> str | None:
 def _page_check(index: Path, tmp_path: Path) -> dict:
     exe = _chromium()
     if exe is None:
-        pytest.skip("no Chromium on this machine (.ci/run installs it)")
+        if os.environ.get("CI"):
+            pytest.fail("no Chromium under CI: .ci/run installs the system package 'chromium'")
+        pytest.skip("no Chromium on this machine (.ci/run installs it: apt-get install chromium)")
     page = index.read_text()
     assert "http://" not in page and "https://" not in page and "<script" not in page  # self-contained, no JS
     check = index.with_name("__check.html")
