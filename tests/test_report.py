@@ -359,7 +359,9 @@ def test_page_renders_in_headless_chromium(synth_report, tmp_path):
     items = summary["galleries"]["random0"]
     assert items and all(f"--frame-id {it['frame_id']}" in it["command"] for it in items)
     page = (out / "index.html").read_text()
-    assert all(f"{it['frame_id']}  #{it['object']}" in page for it in items)
+    for it in items:
+        assert it["caption"][0].startswith(f"#{it['object']} ") and it["caption"][1] == it["frame_id"]
+        assert f"{it['caption'][0]}<br>{it['frame_id']}" in page
 
 
 # --- real samples ---------------------------------------------------------------------------

@@ -29,7 +29,8 @@ class GalleryItem:
 
 
 def caption_lines(row: dict) -> list[str]:
-    lines = [f"{row['frame_id']}  #{row['object']}", f"{row['class']} {row['depth']:.1f} m  n={row['num_noc']}"]
+    """``#object class depth n=NOC``, the frame id, and the suspicion reason (if any)."""
+    lines = [f"#{row['object']} {row['class']} {row['depth']:.1f} m  n={row['num_noc']}", f"{row['frame_id']}"]
     if row.get("suspicion_reason"):
         lines.append(str(row["suspicion_reason"]))
     return lines

@@ -150,26 +150,31 @@ def plot_noc_vs_depth(sets: Sequence[SetAggregates], path: Path) -> Path:
 def plot_coverage(sets: Sequence[SetAggregates], path: Path) -> Path:
     """Share of objects with ≥ 1, ≥ 10, ≥ 50 NOC samples per 10 m depth bin (all classes but DontCare)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(8.0, 4.2))
+    fig, ax = plt.subplots(figsize=(9.0, 4.2))
+    counts = []
     for si, s in enumerate(sets):
         cov = s.coverage_table()
         centres = (np.array(cov["bin_lo_m"]) + np.array(cov["bin_hi_m"])) / 2
         n = np.array(cov["objects"])
+        counts.append(n)
         ok = n > 0
         for t, thr in enumerate(COVERAGE_THRESHOLDS):
             share = np.array([np.nan if v is None else v for v in cov[f"share_ge_{thr}"]], dtype=float)
             ax.plot(centres[ok], 100 * share[ok], color=THRESHOLD_COLOURS[t], ls=SET_STYLES[si]["ls"], marker="o",
                     ms=4, label=f"≥ {thr} NOC" + (f" ({'AB'[si]})" if len(sets) > 1 else ""))  # fmt: skip
-        for x, k in zip(centres[ok], n[ok]):
-            ax.annotate(f"n={k}", (x, 101 + 5 * si), ha="center", fontsize=7, color="0.35" if si == 0 else "0.6")
-    ax.set_ylim(-3, 112)
+    for b, x in enumerate(centres):
+        ns = [int(n[b]) for n in counts]
+        if any(ns):
+            ax.annotate("n=" + " / ".join(str(k) for k in ns), (x, 103), ha="center", fontsize=7, color="0.35")
+    ax.set_ylim(-3, 110)
     ax.set_xlim(0, 100)
     ax.set_xticks(np.arange(0, 101, 10))
-    ax.set_xlabel("depth bin (m, 10 m wide; n = objects in the bin)")
-    ax.set_ylabel("objects with at least that many NOC samples (%)")
+    ns_note = "n = objects in the bin" + (" (A / B)" if len(sets) > 1 else "")
+    ax.set_xlabel(f"depth bin (m, 10 m wide; {ns_note})")
+    ax.set_ylabel("objects with at least that many NOC samples (%)", fontsize=9)
     ax.set_title("supervision coverage" + _ab_note(sets), fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     return _save(fig, path)
 

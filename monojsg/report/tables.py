@@ -205,7 +205,8 @@ def suspicion_scores(
     """``suspicion [N]`` (≥ 1: worth a look; 0 for DontCare) and a reason per object (None below 1).
 
     The largest of: ``few = (FEW_NOC / (num_noc + 1)) · min(box_height / LARGE_PX, 3)`` for near,
-    large, unoccluded, untruncated objects (0 otherwise); ``resid = residual / RESIDUAL_PX``; and,
+    large, unoccluded, untruncated objects (0 otherwise; without an occlusion label "unoccluded" means
+    a visible mask of at least half the 2D box); ``resid = residual / RESIDUAL_PX``; and,
     where the occlusion is labelled (KITTI: ``occlusion_labelled``), ``hidden = MASK_SHARE · box_area /
     mask_area`` for objects labelled fully visible with a 2D box ≥ 25 px tall (a visible mask under
     :data:`MASK_SHARE` of the 2D box although nothing is said to hide the object).
@@ -214,6 +215,10 @@ def suspicion_scores(
         (cls != DONTCARE) & (depth > 0) & (depth < NEAR_M) & (box_height >= LARGE_PX)
         & (occluded <= 0) & (truncated <= 0.3)
     )  # fmt: skip
+    if mask_area is not None and box_area is not None and occlusion_labelled is not None:
+        # no occlusion label (Waymo): an object whose visible mask covers under half its 2D box is
+        # hidden by a nearer one, so few samples are expected
+        expected &= occlusion_labelled | (mask_area >= 0.5 * box_area)
     few = np.where(expected, FEW_NOC / (num_noc + 1.0) * np.minimum(box_height / LARGE_PX, 3.0), 0.0)
     res = np.where(np.isfinite(residual), residual, 0.0) / RESIDUAL_PX
     hidden = np.zeros(len(cls))

@@ -31,13 +31,27 @@ def crop_window(box2d: Sequence[float], width: int, height: int) -> tuple[int, i
     return a, b, c, d
 
 
+def fit_text(text: str, width: int, style: Style, keep_end: bool = False) -> str:
+    """``text`` shortened with an ellipsis (at its end, or at its start with ``keep_end``) to ``width`` px."""
+    if text_size(text, style.font, style.thickness)[0] <= width:
+        return text
+    body = text
+    while len(body) > 1:
+        body = body[1:] if keep_end else body[:-1]
+        cand = "..." + body if keep_end else body + "..."
+        if text_size(cand, style.font, style.thickness)[0] <= width:
+            return cand
+    return body
+
+
 def render_object_crop(
     record: FrameRecord, obj: int, lines: Sequence[str], cell: int = 220, image: np.ndarray | None = None
 ) -> np.ndarray:
     """The object's neighbourhood with its visible-mask outline and NOC samples (colour = NOC),
     scaled to fit a ``cell × cell`` square, above a caption of ``lines``; BGR ``uint8``.
 
-    ``image``: the frame's decoded image when the caller already has it.
+    A caption line too wide for the cell is cut at its end, except the second (the frame id), which
+    keeps its end (``…/1553735853462203`` of a Waymo id). ``image``: the decoded frame, if at hand.
     """
     img = decode_image(record) if image is None else image
     h, w = img.shape[:2]
@@ -66,7 +80,6 @@ def render_object_crop(
     lh = style.line_height
     cap = np.full((lh * len(lines) + 4, cell, 3), 40, np.uint8)
     for i, line in enumerate(lines):
-        while text_size(line, style.font, style.thickness)[0] > cell - 4 and len(line) > 3:
-            line = line[:-1]
+        line = fit_text(line, cell - 6, style, keep_end=i == 1)
         put_text(cap, line, (3, 2 + (i + 1) * lh - 5), (235, 235, 235), style.font, style.thickness, halo=False)
     return np.concatenate([canvas, cap], axis=0)
