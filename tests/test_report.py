@@ -426,3 +426,23 @@ def test_suspicion_rules():
     assert s[5] == pytest.approx(0.3 * 4000 / 200) and "visible mask 5 % of its 2D box" in why[5]
     s2, _ = suspicion_scores(cls, depth, bh, occ, trunc, n, resid, mask, box, np.zeros(6, bool))
     assert s2[5] < 1  # Waymo: occlusion not labelled, a small mask is no contradiction
+
+
+def test_extra_count_columns_pass_through(synth_shards, tmp_path):
+    """A shard column ``obj_num_*`` the report does not know (a dataset's own count) comes through as ``num_*``."""
+    from monojsg.schema import Manifest, ShardEntry, sha256_file
+
+    man = Manifest.read(synth_shards)
+    d = tmp_path / "extra"
+    d.mkdir()
+    entries = []
+    for e in man.shards:
+        t = pq.read_table(synth_shards / e.file)
+        doubled = [[2 * v for v in row] for row in t.column("obj_num_lidar_points").to_pylist()]
+        t = t.append_column("obj_num_lidar_points_in_box", pa.array(doubled, pa.list_(pa.int32())))
+        pq.write_table(t.replace_schema_metadata(pq.read_schema(synth_shards / e.file).metadata), d / e.file)
+        entries.append(ShardEntry(e.file, e.frame_ids, e.num_rows, sha256_file(d / e.file)))
+    Manifest(man.dataset, man.split, man.config, man.code_version, entries, man.skipped).write(d)
+    build_report(d, tmp_path / "rep", progress=False, html=False)
+    o = pq.read_table(tmp_path / "rep" / "objects.parquet")
+    assert o.column("num_lidar_points_in_box").to_pylist() == [2 * v for v in o.column("num_lidar_points").to_pylist()]

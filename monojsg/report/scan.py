@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 from monojsg.schema import Manifest, ShardError, check_schema_version
 
 from .aggregate import ChangeTracker, SetAggregates
-from .tables import LIDAR_COLUMN, TABLE_COLUMNS, row_group_tables, skipped_frames_table
+from .tables import LIDAR_COLUMN, TABLE_COLUMNS, extra_count_columns, row_group_tables, skipped_frames_table
 
 
 @dataclass
@@ -81,18 +81,25 @@ def scan_shard_set(
     agg = SetAggregates(name, seed=seed)
     agg.skipped = list(man.skipped)
     counts: dict[str, tuple[np.ndarray, np.ndarray]] | None = {} if keep_counts else None
-    cols = list(TABLE_COLUMNS) + ([LIDAR_COLUMN] if with_lidar else [])
+    extras: list[str] = []
+    if man.shards:
+        try:
+            extras = extra_count_columns(pq.read_schema(Path(root) / man.shards[0].file).names)
+        except (OSError, pa.ArrowInvalid):
+            pass  # iter_row_groups names the file and the problem
+    cols = list(TABLE_COLUMNS) + ([LIDAR_COLUMN] if with_lidar else []) + extras
     sinks = None
     if out_dir is not None:
-        from .tables import FRAME_SCHEMA, OBJECT_SCHEMA
+        from .tables import FRAME_SCHEMA, object_schema
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        sinks = (_TableSink(out / "objects.parquet", OBJECT_SCHEMA), _TableSink(out / "frames.parquet", FRAME_SCHEMA))
+        sinks = (_TableSink(out / "objects.parquet", object_schema(extras)),
+                 _TableSink(out / "frames.parquet", FRAME_SCHEMA))  # fmt: skip
     try:
         for rg in iter_row_groups(root, cols):
             try:
-                t = row_group_tables(rg.table, rg.shard, rg.index, rg.first_frame, with_lidar)
+                t = row_group_tables(rg.table, rg.shard, rg.index, rg.first_frame, with_lidar, extras)
             except (pa.ArrowInvalid, ValueError, IndexError) as exc:
                 raise ShardError(f"{Path(root) / rg.shard}: row group {rg.index}: cannot be tabulated ({exc})") from exc
             agg.add(t.objects, t.frames)

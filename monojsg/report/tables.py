@@ -86,6 +86,25 @@ OBJECT_SCHEMA = pa.schema(
     ]
 )
 
+#: Per-object count columns of the shards that the objects table always has; any other ``obj_num_*``
+#: column a shard set carries (a dataset's own count, e.g. Waymo's points in the box) is passed
+#: through as ``num_*`` (:func:`extra_count_columns`).
+KNOWN_COUNT_COLUMNS = frozenset({"obj_num_noc", "obj_num_lidar_points"})
+
+
+def extra_count_columns(names) -> list[str]:
+    """The shard columns ``obj_num_*`` beyond :data:`KNOWN_COUNT_COLUMNS`, sorted."""
+    return sorted(c for c in names if c.startswith("obj_num_") and c not in KNOWN_COUNT_COLUMNS)
+
+
+def object_schema(extra_columns=()) -> pa.Schema:
+    """:data:`OBJECT_SCHEMA` plus one ``int64`` column ``num_*`` per extra ``obj_num_*`` shard column."""
+    schema = OBJECT_SCHEMA
+    for c in extra_columns:
+        schema = schema.append(pa.field(c[len("obj_") :], pa.int64()))
+    return schema
+
+
 FRAME_SCHEMA = pa.schema(
     [
         ("frame_id", pa.string()),
@@ -251,11 +270,13 @@ class RowGroupTables:
 
 
 def row_group_tables(
-    table: pa.Table, shard: str, row_group: int, first_index: int, with_lidar: bool = True
+    table: pa.Table, shard: str, row_group: int, first_index: int, with_lidar: bool = True,
+    extra_columns=(),
 ) -> RowGroupTables:
     """The ``objects`` / ``frames`` rows of one row group (a projection holding :data:`TABLE_COLUMNS`).
 
-    ``first_index`` is the manifest-order index of the row group's first frame (``viz noc --index``).
+    ``first_index`` is the manifest-order index of the row group's first frame (``viz noc --index``);
+    ``extra_columns``: ``obj_num_*`` shard columns passed through (null where this row group lacks one).
     """
     F = table.num_rows
     names = set(table.column_names)
@@ -388,6 +409,16 @@ def row_group_tables(
         },
         schema=OBJECT_SCHEMA,
     )
+    for c in extra_columns:
+        if c in names and _arr(table, c).null_count < table.num_rows:
+            a = _arr(table, c)
+            valid = np.repeat(a.is_valid().to_numpy(zero_copy_only=False), n_per)
+            v = np.zeros(N, np.int64)
+            v[valid] = flat_values(a, dtype=np.int64)
+            col = pa.array(v, pa.int64(), mask=~valid)
+        else:
+            col = pa.nulls(N, pa.int64())
+        objects = objects.append_column(pa.field(c[len("obj_") :], pa.int64()), col)
     care = cls != DONTCARE
     n_care = np.bincount(row[care], minlength=F)[:F] if N else np.zeros(F, np.int64)
     n_with = np.bincount(row[care & (num_noc > 0)], minlength=F)[:F] if N else np.zeros(F, np.int64)

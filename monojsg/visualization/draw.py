@@ -246,6 +246,15 @@ def header_bar(width: int, lines: Sequence[str | Sequence[str]], style: Style | 
     return bar
 
 
+def readable(colour: Sequence[int], floor: int = 200) -> tuple[int, int, int]:
+    """A class colour brightened (hue kept) until its strongest channel reaches ``floor``, for text."""
+    c = np.asarray(colour, dtype=np.float64)
+    m = c.max()
+    if m >= floor or m <= 0:
+        return tuple(int(v) for v in c)
+    return tuple(int(round(v)) for v in c * (floor / m))
+
+
 def rects_overlap(a: Sequence[float], b: Sequence[float]) -> bool:
     """Axis-aligned rectangles ``(x1, y1, x2, y2)`` (inclusive-exclusive) overlap."""
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
@@ -327,7 +336,8 @@ def draw_labels(
             cv2.line(out, lead[0], lead[1], col, style.thin, cv2.LINE_AA)
     for t, r, col in zip(labels, rects, colours):
         asc = text_size(t, style.font, style.thickness)[1]
-        put_text(out, t, (int(r[0]) + halo_width(style.thickness), int(r[1]) + asc), col, style.font, style.thickness)
+        put_text(out, t, (int(r[0]) + halo_width(style.thickness), int(r[1]) + asc), readable(col), style.font,
+                 style.thickness)  # fmt: skip
     return out
 
 
