@@ -446,3 +446,16 @@ def test_extra_count_columns_pass_through(synth_shards, tmp_path):
     build_report(d, tmp_path / "rep", progress=False, html=False)
     o = pq.read_table(tmp_path / "rep" / "objects.parquet")
     assert o.column("num_lidar_points_in_box").to_pylist() == [2 * v for v in o.column("num_lidar_points").to_pylist()]
+
+
+def test_bad_input_names_the_file_and_leaves_nothing(synth_shards, tmp_path, capsys):
+    assert main(["report", str(tmp_path), "--out-dir", str(tmp_path / "r0"), "--no-progress"]) == 2
+    assert "manifest not found" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    shutil.copytree(synth_shards, bad)
+    shard = next(bad.glob("*.parquet"))
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    out = tmp_path / "r1"
+    assert main(["report", str(bad), "--out-dir", str(out), "--no-progress"]) == 2
+    assert shard.name in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())  # no table, no temporary file
