@@ -235,6 +235,8 @@ def test_compare_finds_the_objects_a_margin_change_changed(synth_root, synth_sha
     assert deltas == sorted(deltas, reverse=True)
     t = pq.read_table(out / "compare_changes.parquet")
     assert t.num_rows == len(changed)
+    state = _page_check(out / "index.html", tmp_path)  # both sets' plots and galleries load
+    assert state["bad"] == [] and state["errors"] == [] and state["images"] >= 8
     page = (out / "index.html").read_text()
     assert "margin 0.0" in page and "margin 0.1" in page and "changed the most" in page
     assert len(summary["sets"]) == 2 and summary["sets"][1]["name"] == "margin 0.1"
