@@ -206,15 +206,6 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
         )  # fmt: skip
     ckpt = stage2 / "last.pt" if (stage2 / "last.pt").exists() else stage1 / "last.pt"
     val_ids = kitti / "ImageSets" / "val.txt"
-    gt_pred = out / "results" / "gt_as_predictions"
-    _write_gt_as_predictions(kitti / "training" / "label_2", val_ids, gt_pred)
-    stage(
-        "7c. KITTI evaluation of the GT fed back as predictions (reference)",
-        ("eval", "kitti"),
-        ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(gt_pred), "--ids",
-         str(val_ids), "--quiet", "--json", str(out / "results" / "eval_gt.json")],
-        output=out / "results" / "eval_gt.txt",
-    )  # fmt: skip
     for tag, extra in (("refined", []), ("proposals", ["--no-refine"])):
         res = out / "results" / tag
         if stage(f"6. inference on val ({tag})", ("infer", None),
@@ -227,6 +218,15 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
                  "--ids", str(val_ids), "--quiet", "--json", str(out / "results" / f"eval_{tag}.json")],
                 output=out / "results" / f"eval_{tag}.txt",
             )  # fmt: skip
+    gt_pred = out / "results" / "gt_as_predictions"
+    _write_gt_as_predictions(kitti / "training" / "label_2", val_ids, gt_pred)
+    stage(
+        "8. KITTI evaluation of the GT as predictions (reference)",
+        ("eval", "kitti"),
+        ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(gt_pred), "--ids",
+         str(val_ids), "--quiet", "--json", str(out / "results" / "eval_gt.json")],
+        output=out / "results" / "eval_gt.txt",
+    )  # fmt: skip
 
 
 def _write_gt_as_predictions(label_dir, ids_file, out_dir) -> None:
