@@ -33,6 +33,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("eval", "waymo"): "monojsg.cli.eval_waymo",
     ("viz", "noc"): "monojsg.cli.viz_noc",
     ("viz", "energy"): "monojsg.cli.viz_energy",
+    ("report", None): "monojsg.cli.report",
     ("diagnose", "refine"): "monojsg.cli.diagnose_refine",
     ("bench", "preprocess"): "monojsg.cli.bench_preprocess",
     ("bench", "synth"): "monojsg.cli.bench_synth",
@@ -41,6 +42,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("bench", "eval-kitti"): "monojsg.cli.bench_eval_kitti",
     ("bench", "eval-waymo"): "monojsg.cli.bench_eval_waymo",
     ("bench", "preprocess-waymo"): "monojsg.cli.bench_preprocess_waymo",
+    ("bench", "report"): "monojsg.cli.bench_report",
 }
 
 #: Commands that read or write datasets or shards, which may live in object stores: they take
