@@ -2,13 +2,16 @@
 
 - :class:`LoaderConfig`: input size, target resolution, object filters, augmentation switches.
 - :class:`TargetBuilder`: one :class:`monojsg.schema.FrameRecord` → one sample of the batch contract.
-- :class:`ShardStream`: ``IterableDataset`` over row groups (DDP / worker split, bounded shuffle).
-- :class:`ShardFrames`: map-style access for evaluation and visualisation.
-- :func:`collate`, :class:`ShardLoader` (exact mid-epoch resume), :func:`build_loader`.
+- :mod:`~monojsg.datasets.plan`: the epoch's topology-free global sequence and its rank / worker split.
+- :class:`ShardStream`: ``IterableDataset`` over row groups, local or remote (:class:`ShardSource`,
+  :class:`ShardCache`); :class:`ShardFrames`: map-style access for evaluation and visualisation.
+- :func:`collate` (:mod:`~monojsg.datasets.transport`), :class:`ShardLoader` (exact mid-epoch
+  resume on any topology), :func:`build_loader`; :class:`StreamConfig` (shuffle, cache, workers).
 
 The batch contract and the resume protocol are documented in ``docs/loader.md``.
 """
 
+from .cache import ShardCache
 from .config import (
     DEFAULT_CLASSES,
     DEFAULT_DEPTH_RANGE,
@@ -16,23 +19,19 @@ from .config import (
     DEFAULT_MAX_OBJECTS,
     DEFAULT_MIN_BOX_HEIGHT,
     DEFAULT_MIN_VISIBLE_PIXELS,
+    DEFAULT_READ_AHEAD,
+    DEFAULT_SHUFFLE_BUFFER,
+    DEFAULT_SHUFFLE_ROW_GROUPS,
     KITTI_INPUT_SIZE,
     OUTPUT_STRIDE,
     WAYMO_INPUT_SIZE,
     LoaderConfig,
+    StreamConfig,
 )
-from .stream import (
-    DEFAULT_SHUFFLE_BUFFER,
-    ShardFrames,
-    ShardLoader,
-    ShardStream,
-    build_loader,
-    collate,
-    rank_slice,
-    row_group_order,
-    simulate_round_robin,
-    worker_slice,
-)
+from .dataset import ShardFrames, ShardStream
+from .loader import ShardLoader, build_loader
+from .plan import distinct_per_batch, epoch_sequence, position_after, rank_batches, rank_correlation, worker_batches
+from .source import ShardSource
 from .targets import (
     LOADER_COLUMNS,
     FrameView,
@@ -44,5 +43,6 @@ from .targets import (
     gaussian_radius,
     normalize_batch,
 )
+from .transport import PackedBatch, collate, packed_collate
 
 __all__ = [name for name in dir() if not name.startswith("_")]

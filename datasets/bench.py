@@ -39,9 +39,11 @@ from torch.utils.data import default_collate
 from monojsg.schema import FrameRecord, Manifest
 
 from .config import LoaderConfig
-from .stream import ShardLoader, ShardStream, collate
+from .dataset import ShardStream
+from .loader import ShardLoader
 from .targets import LOADER_COLUMNS, TargetBuilder, decode_image, finish_batch, fit_scale, pad_image, resize_image
 from .testing import repeated_manifest
+from .transport import collate
 
 
 class DecodeOnly:

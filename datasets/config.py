@@ -125,3 +125,72 @@ class LoaderConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+#: Row groups open side by side in the epoch's global sequence (``shuffle_row_groups``, ``M``).
+#: Chosen by measurement (``monojsg bench loader`` prints the table): on Waymo-like shards
+#: (16 segments, row groups of 16 consecutive frames) 8 lanes give ~7.8 distinct segments per batch
+#: of 8 (the most a batch of 8 can have), 4 give 4, 16 give ~7.4 (16 lanes cannot always hold 16
+#: different segments near the end of an epoch); memory grows with ``M``.
+DEFAULT_SHUFFLE_ROW_GROUPS = 8
+#: Block-shuffle size (positions) applied on top of the lanes (``shuffle_buffer``, ``B``); 0 is off.
+#: The lanes already deal one row of every open row group per ``M`` positions in a random order;
+#: a block shuffle over that stratified order only brings repeats back (8 lanes: 7.8 → 6.1
+#: segments per batch with ``B = 16``), so it is off by default.
+DEFAULT_SHUFFLE_BUFFER = 0
+#: Row groups each worker reads ahead of the one it needs now (background thread).
+DEFAULT_READ_AHEAD = 2
+#: Default bound of the local cache of remote shards (bytes), when ``cache_dir`` is set.
+DEFAULT_CACHE_BYTES = 64 << 30
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """How shards are streamed (``data.loader`` keys of the training config, next to :class:`LoaderConfig`'s).
+
+    Attributes:
+        shuffle_row_groups: ``M``, row groups open side by side in the global sequence (memory:
+            about ``M + read_ahead`` row groups per worker, ``docs/loader.md``).
+        shuffle_buffer: ``B``, block-shuffle size in positions (0: off).
+        read_ahead: row groups read ahead per worker.
+        cache_dir: local cache of remote shards (``None``: stream them with range reads).
+        cache_bytes: bound of that cache (LRU), shared by every worker and rank of the machine.
+        storage_options: passed to :func:`monojsg.storage.resolve` (endpoint, credentials).
+        persistent_workers: keep the worker processes across epochs.
+        normalize_on_device: when training on CUDA, send the ``uint8`` image and normalise there.
+    """
+
+    shuffle_row_groups: int = DEFAULT_SHUFFLE_ROW_GROUPS
+    shuffle_buffer: int = DEFAULT_SHUFFLE_BUFFER
+    read_ahead: int = DEFAULT_READ_AHEAD
+    cache_dir: str | None = None
+    cache_bytes: int = DEFAULT_CACHE_BYTES
+    storage_options: dict[str, Any] = field(default_factory=dict)
+    persistent_workers: bool = True
+    normalize_on_device: bool = True
+
+    def __post_init__(self) -> None:
+        if self.shuffle_row_groups < 1:
+            raise ValueError(f"shuffle_row_groups must be >= 1, got {self.shuffle_row_groups}")
+        if self.shuffle_buffer < 0 or self.read_ahead < 0:
+            raise ValueError("shuffle_buffer and read_ahead must be >= 0")
+        if self.cache_bytes <= 0:
+            raise ValueError(f"cache_bytes must be positive, got {self.cache_bytes}")
+
+    @classmethod
+    def keys(cls) -> set[str]:
+        return set(cls.__dataclass_fields__)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StreamConfig:
+        unknown = set(d) - cls.keys()
+        if unknown:
+            raise ValueError(f"unknown stream config keys: {sorted(unknown)}")
+        kw = dict(d)
+        for k in ("shuffle_row_groups", "shuffle_buffer", "read_ahead", "cache_bytes"):
+            if k in kw:
+                kw[k] = int(kw[k])
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -17,7 +17,6 @@ from monojsg.datasets import (
     TargetBuilder,
     build_loader,
     collate,
-    simulate_round_robin,
 )
 from monojsg.datasets.targets import normalize_batch
 from monojsg.datasets.testing import make_frame_record, write_synthetic_shards
@@ -74,7 +73,7 @@ def test_equal_ranks_and_epochs(shards):
     assert [s["frame_id"] for s in ds] == e0  # a pure function of (seed, epoch)
 
 
-@pytest.mark.parametrize("num_workers,batch_size,stop", [(2, 5, 3), (2, 5, 4), (0, 4, 2)])
+@pytest.mark.parametrize("num_workers,batch_size,stop", [(2, 5, 3), (2, 5, 4), (0, 4, 2), (3, 2, 9)])
 def test_resume_mid_epoch_gives_the_remaining_sequence(shards, num_workers, batch_size, stop):
     def make():
         return build_loader(shards, CFG, batch_size=batch_size, num_workers=num_workers, shuffle=True, seed=3,
@@ -95,7 +94,7 @@ def test_resume_mid_epoch_gives_the_remaining_sequence(shards, num_workers, batc
             state = loader.state_dict()
             break
     state = json.loads(json.dumps(state))  # a checkpoint round trip
-    assert state["batches_consumed"] == stop
+    assert state["position"] == stop * batch_size
     resumed = make()
     resumed.load_state_dict(state)
     resumed.set_epoch(2)  # the training loop's usual call keeps the pending resume
@@ -103,17 +102,6 @@ def test_resume_mid_epoch_gives_the_remaining_sequence(shards, num_workers, batc
     assert head + tail == full
     again = _ids(resumed)  # the next pass starts the epoch from the beginning
     assert again == full
-
-
-@pytest.mark.filterwarnings("ignore:This DataLoader will create")
-def test_round_robin_simulation_matches_the_dataloader(shards):
-    ds = ShardStream(shards, CFG, seed=1, rank=0, world_size=1, normalize=False)
-    loader = ShardLoader(ds, batch_size=4, num_workers=3)
-    per_worker = loader.batches_per_worker()
-    ids = [b["frame_id"] for b in loader]
-    assert len(ids) == len(loader) == sum(per_worker)
-    taken, nxt = simulate_round_robin(per_worker, len(ids) - 1)
-    assert sum(taken) == len(ids) - 1 and per_worker[nxt] - taken[nxt] == 1
 
 
 def test_loader_normalises_like_the_sample_builder(shards):

@@ -48,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
+    from monojsg.datasets import ShardFrames, collate
     from monojsg.datasets.config import LoaderConfig
-    from monojsg.datasets.stream import ShardFrames, collate
     from monojsg.models import build_model
     from monojsg.models.monojsg_model import detection_proposals
     from monojsg.models.refine_ceiling import CeilingReport, format_ceiling

@@ -59,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
+    from monojsg.datasets import ShardFrames, collate
     from monojsg.datasets.config import LoaderConfig
-    from monojsg.datasets.stream import ShardFrames, collate
     from monojsg.geometry import write_kitti_label
     from monojsg.models import build_model
     from monojsg.schema import ShardError
