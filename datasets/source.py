@@ -59,6 +59,28 @@ def shard_uri(root: str, file: str) -> str:
     return storage.join(root, file)
 
 
+#: Parquet's trailer: 4-byte little-endian footer length + the magic.
+_PARQUET_MAGIC = b"PAR1"
+
+
+def read_footer(f: pa.NativeFile, size: int) -> pq.FileMetaData:
+    """The footer of a Parquet file in two exact range reads (trailer, then metadata).
+
+    ``pq.read_metadata`` on a remote file reads a speculative 64 KiB tail, more than a small
+    shard's footer; on an object store every byte is a transferred byte.
+    """
+    if size < 12:
+        raise ValueError(f"{size} bytes is too small for a Parquet file")
+    trailer = f.read_at(8, size - 8)
+    if trailer[4:] != _PARQUET_MAGIC:
+        raise ValueError("no Parquet magic at the end of the file")
+    n = int.from_bytes(trailer[:4], "little")
+    if n + 12 > size:
+        raise ValueError(f"footer length {n} exceeds the file size {size}")
+    footer = f.read_at(n, size - 8 - n)
+    return pq.read_metadata(pa.BufferReader(_PARQUET_MAGIC + footer + trailer))
+
+
 @dataclass(frozen=True)
 class ShardFile:
     uri: str
@@ -95,20 +117,19 @@ class ShardSource:
         for entry in self.manifest.shards:
             uri = shard_uri(self.root, entry.file)
             try:
-                st = storage.stat(uri, self.storage_options)
-            except storage.StorageError as exc:
-                raise ShardError(f"{uri}: cannot read ({exc})") from None
-            if st is None:
-                raise ShardError(f"{uri}: shard file listed in {self.manifest_uri} is missing")
-            try:
                 with storage.open_input(uri, self.storage_options) as f:
-                    meta = pq.read_metadata(f)
-            except (OSError, pa.ArrowInvalid) as exc:
+                    size = f.size()
+                    meta = read_footer(f, size)
+            except storage.StorageError as exc:
+                if getattr(exc, "errno", None) == 2:
+                    raise ShardError(f"{uri}: shard file listed in {self.manifest_uri} is missing") from None
+                raise ShardError(f"{uri}: cannot read ({exc})") from None
+            except (OSError, pa.ArrowInvalid, ValueError) as exc:
                 raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
             check_schema_version(uri, meta.schema.to_arrow_schema())
             if meta.num_rows != entry.num_rows:
                 raise ShardError(f"{uri}: {meta.num_rows} rows, the manifest says {entry.num_rows}")
-            self.files.append(ShardFile(uri, entry.sha256, st.size, storage.is_local(uri)))
+            self.files.append(ShardFile(uri, entry.sha256, size, storage.is_local(uri)))
             self.meta.append(meta)
         self.cache = None
         if cache_dir is not None and any(not f.local for f in self.files):

@@ -196,3 +196,109 @@ def repeated_manifest(shard_dir: str | Path, out_dir: str | Path, times: int) ->
     out.mkdir(parents=True, exist_ok=True)
     m.write(out)
     return out
+
+
+class CountingProxy:
+    """A TCP proxy in front of an HTTP server that counts the bytes the server sends back.
+
+    Put between the loader and the local S3 server (``AWS_ENDPOINT_URL`` → :attr:`endpoint`), it
+    measures what crosses the wire — response headers and bodies of every process (main, workers),
+    real bytes over HTTP — without patching a client. ``reset()`` zeroes the counters.
+    """
+
+    def __init__(self, target_host: str, target_port: int) -> None:
+        import socket
+        import threading
+
+        self.target = (target_host, int(target_port))
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.listen(64)
+        self.port = int(self._sock.getsockname()[1])
+        self.endpoint = f"http://127.0.0.1:{self.port}"
+        self.bytes_down = 0
+        self.bytes_up = 0
+        self.connections = 0
+        self._lock = threading.Lock()
+        self._closed = False
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def reset(self) -> None:
+        with self._lock:
+            self.bytes_down = self.bytes_up = self.connections = 0
+
+    def _accept(self) -> None:
+        import socket
+        import threading
+
+        while not self._closed:
+            try:
+                client, _ = self._sock.accept()
+            except OSError:
+                return
+            try:
+                upstream = socket.create_connection(self.target)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self.connections += 1
+            threading.Thread(target=self._pipe, args=(client, upstream, False), daemon=True).start()
+            threading.Thread(target=self._pipe, args=(upstream, client, True), daemon=True).start()
+
+    def _pipe(self, src, dst, down: bool) -> None:
+        import socket
+
+        try:
+            while True:
+                data = src.recv(1 << 16)
+                if not data:
+                    break
+                with self._lock:  # counted before it is forwarded: a reader never sees bytes not yet counted
+                    if down:
+                        self.bytes_down += len(data)
+                    else:
+                        self.bytes_up += len(data)
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                s.close()
+
+    def close(self) -> None:
+        self._closed = True
+        self._sock.close()
+
+    def __enter__(self) -> CountingProxy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def upload_shards(shard_dir: str | Path, dest: str, storage_options: dict | None = None) -> str:
+    """Copy a local shard directory (``manifest.json`` + the shards it lists) to ``dest`` (a URI); returns ``dest``."""
+    from monojsg import storage
+
+    src = Path(shard_dir)
+    m = Manifest.read(src)
+    for entry in m.shards:
+        storage.write_bytes(storage.join(dest, entry.file), (src / entry.file).read_bytes(), storage_options)
+    storage.write_bytes(storage.join(dest, "manifest.json"), (src / "manifest.json").read_bytes(), storage_options)
+    return dest
+
+
+def write_segment_shards(out_dir: str | Path, segments: int, frames_per_segment: int, row_group_frames: int = 16,
+                         **record_kwargs) -> Manifest:
+    """Waymo-like shards: one shard per segment of ``frames_per_segment`` consecutive frames, row
+    groups of ``row_group_frames`` (:func:`write_synthetic_shards` with one shard per segment)."""
+    record_kwargs.setdefault("dataset", "waymo")
+    return write_synthetic_shards(out_dir, segments * frames_per_segment, frames_per_shard=frames_per_segment,
+                                  row_group_frames=row_group_frames, **record_kwargs)

@@ -1,0 +1,136 @@
+"""Topology-free order: a state saved on one (ranks × workers × batch) resumes on another with the same global order."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from monojsg.datasets import (
+    LoaderConfig,
+    ShardStream,
+    build_loader,
+    distinct_per_batch,
+    epoch_sequence,
+    rank_batches,
+    rank_correlation,
+)
+from monojsg.datasets.testing import write_synthetic_shards
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")
+
+CFG = LoaderConfig(input_size=(64, 160))
+NUM_FRAMES = 45  # 6 shards (8 × 5 + 5), row groups of 3: uneven everywhere
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    d = tmp_path_factory.mktemp("elastic")
+    write_synthetic_shards(d, NUM_FRAMES, frames_per_shard=8, row_group_frames=3, width=150, height=60, per_face=4)
+    return d
+
+
+def _loaders(shards, world_size, num_workers, batch_size, equal_ranks=False):
+    return [build_loader(shards, CFG, batch_size=batch_size, num_workers=num_workers, shuffle=True, seed=5,
+                         drop_last=False, rank=r, world_size=world_size, equal_ranks=equal_ranks)
+            for r in range(world_size)]  # fmt: skip
+
+
+def _run(loaders, epoch, state=None, stop=None):
+    """Step the ranks in lockstep; returns the global order [(frame, flipped)] and rank 0's state at ``stop``."""
+    its = []
+    for ld in loaders:
+        if state is not None:
+            ld.load_state_dict(state)
+        ld.set_epoch(epoch)
+        its.append(iter(ld))
+    order, saved, step = [], None, 0
+    while True:
+        got = False
+        for it in its:
+            b = next(it, None)
+            if b is not None:
+                got = True
+                order.extend(zip(b["frame_id"], b["flipped"].tolist()))
+        if not got:
+            break
+        step += 1
+        if stop is not None and step == stop:
+            saved = json.loads(json.dumps(loaders[0].state_dict()))
+            break
+    return order, saved
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(shards):
+    order, _ = _run(_loaders(shards, 1, 0, 4), epoch=1)
+    return order
+
+
+def test_global_order_is_the_same_on_every_topology(shards, uninterrupted):
+    ids = [f for f, _ in uninterrupted]
+    assert sorted(ids) == [f"{i:06d}" for i in range(NUM_FRAMES)]
+    ds = ShardStream(shards, CFG, seed=5, rank=0, world_size=1, normalize=False)
+    assert ids == [f"{i:06d}" for i in ds.sequence(1)]  # the pure sequence of (seed, epoch)
+    for world, workers, batch in ((2, 2, 4), (3, 1, 2)):
+        order, _ = _run(_loaders(shards, world, workers, batch), epoch=1)
+        assert order == uninterrupted  # same frames, order and flips
+
+
+@pytest.mark.parametrize("new", [(3, 1, 4), (1, 3, 4), (3, 1, 3), (1, 3, 5)], ids=lambda t: "x".join(map(str, t)))
+def test_resume_on_another_topology_continues_the_global_order(shards, uninterrupted, new):
+    head, state = _run(_loaders(shards, 2, 2, 4), epoch=1, stop=3)  # 2 ranks × 2 workers, batch 4
+    assert state["position"] == 3 * 2 * 4 and len(head) == 24
+    world, workers, batch = new  # another world size / worker count, and a batch-size change
+    tail, _ = _run(_loaders(shards, world, workers, batch), epoch=1, state=state)
+    assert head + tail == uninterrupted
+    assert sorted(f for f, _ in head + tail) == [f"{i:06d}" for i in range(NUM_FRAMES)]
+
+
+def test_equal_ranks_keeps_lockstep_after_an_elastic_resume(shards, uninterrupted):
+    head, state = _run(_loaders(shards, 2, 2, 4, equal_ranks=True), epoch=1, stop=2)
+    loaders = _loaders(shards, 3, 1, 4, equal_ranks=True)
+    counts = []
+    for ld in loaders:
+        ld.load_state_dict(state)
+        ld.set_epoch(1)
+        counts.append(sum(len(b["frame_id"]) for b in ld))
+    assert len(set(counts)) == 1  # every rank the same number of samples: DDP steps in lockstep
+    rest = NUM_FRAMES - 16
+    assert counts[0] == 4 * (rest // 12) + (rest % 12) // 3  # full steps of 3 × 4, the tail cut to a multiple of 3
+
+
+def test_split_rule_covers_the_rest_exactly():
+    for total, start, world, batch, equal in ((45, 8, 3, 4, False), (45, 0, 2, 5, True), (7, 3, 4, 2, False)):
+        got = np.concatenate([np.arange(a, b) for r in range(world)
+                              for a, b in rank_batches(total, start, r, world, batch, equal, False)])  # fmt: skip
+        if equal:
+            assert len(got) == (total - start) - ((total - start) % (world * batch)) % world
+        else:
+            assert np.array_equal(np.sort(got), np.arange(start, total))
+
+
+def test_sequence_mixes_segments_and_forgets_storage_order():
+    # Waymo-like: 16 segments (one shard each) of 64 frames, row groups of 16 consecutive frames
+    rows = np.full(16 * 4, 16)
+    shard = np.repeat(np.arange(16), 4)
+    seq = epoch_sequence(shard, rows, seed=0, epoch=0, shuffle=True, lanes=8, block=0)
+    assert np.array_equal(np.sort(seq), np.arange(rows.sum()))
+    assert distinct_per_batch(np.repeat(shard, rows)[seq], 8) >= 7.0
+    assert abs(rank_correlation(seq)) < 0.3
+    one = epoch_sequence(shard, rows, seed=0, epoch=0, shuffle=True, lanes=1, block=0)
+    assert distinct_per_batch(np.repeat(shard, rows)[one], 8) < 1.5  # one row group at a time
+    assert np.array_equal(seq, epoch_sequence(shard, rows, seed=0, epoch=0, shuffle=True, lanes=8, block=0))
+    assert not np.array_equal(seq, epoch_sequence(shard, rows, seed=0, epoch=1, shuffle=True, lanes=8, block=0))
+
+
+def test_resume_rejects_another_sequence(shards):
+    ld = _loaders(shards, 1, 0, 4)[0]
+    state = ld.state_dict()
+    other = build_loader(shards, CFG, batch_size=4, num_workers=0, seed=5, shuffle_row_groups=2)
+    with pytest.raises(ValueError, match="shuffle_row_groups=8"):
+        other.load_state_dict(state)
+    with pytest.raises(ValueError, match="no 'position'"):
+        ld.load_state_dict({"epoch": 0, "batches_consumed": 3})
