@@ -28,30 +28,6 @@ from .cache import ShardCache
 from .config import DEFAULT_READ_AHEAD
 
 
-def read_manifest(root: str, storage_options: dict[str, Any] | None = None) -> Manifest:
-    """``manifest.json`` of a shard directory, local or remote (checked like :meth:`Manifest.read`)."""
-    if storage.is_local(root):
-        return Manifest.read(storage.local_path(root))
-    uri = storage.join(root, MANIFEST_NAME)
-    try:
-        text = storage.read_text(uri, storage_options)
-    except storage.StorageError as exc:
-        if getattr(exc, "errno", None) == 2:
-            raise ShardError(f"{uri}: manifest not found (is this a 'monojsg preprocess' output folder?)") from None
-        raise ShardError(f"{uri}: cannot read the manifest ({exc})") from None
-    import tempfile
-
-    # One implementation of the manifest checks (Manifest.read), fed through a local copy until
-    # Manifest.read takes URIs itself; errors name the URI.
-    with tempfile.TemporaryDirectory(prefix="monojsg-manifest-") as tmp:
-        with open(os.path.join(tmp, MANIFEST_NAME), "w") as f:
-            f.write(text)
-        try:
-            return Manifest.read(tmp)
-        except ShardError as exc:
-            raise ShardError(str(exc).replace(os.path.join(tmp, MANIFEST_NAME), uri)) from None
-
-
 def shard_uri(root: str, file: str) -> str:
     """Where a manifest entry's file lives: ``file`` itself when absolute (or a URI), else under ``root``."""
     if "://" in file or os.path.isabs(file):
@@ -109,7 +85,7 @@ class ShardSource:
     ) -> None:
         self.root = os.fspath(root)
         self.storage_options = dict(storage_options or {})
-        self.manifest = read_manifest(self.root, self.storage_options)
+        self.manifest = Manifest.read(self.root, self.storage_options)
         self.manifest_uri = storage.join(self.root, MANIFEST_NAME)
         self.open_files = max(1, int(open_files))
         self.files: list[ShardFile] = []
@@ -119,6 +95,9 @@ class ShardSource:
             try:
                 with storage.open_input(uri, self.storage_options) as f:
                     size = f.size()
+                    if entry.num_bytes is not None and size != entry.num_bytes:
+                        raise ShardError(f"{uri}: {size} bytes, the manifest says {entry.num_bytes}; "
+                                         "the shard was changed or truncated")  # fmt: skip
                     meta = read_footer(f, size)
             except storage.StorageError as exc:
                 if getattr(exc, "errno", None) == 2:

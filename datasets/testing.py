@@ -183,6 +183,7 @@ def repeated_manifest(shard_dir: str | Path, out_dir: str | Path, times: int) ->
                     num_rows=s.num_rows,
                     sha256=s.sha256,
                     num_row_groups=s.num_row_groups,
+                    num_bytes=s.num_bytes,
                 )
             )
     m = Manifest(
