@@ -24,6 +24,7 @@ not grow with its size.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import threading
@@ -38,11 +39,12 @@ from torch.utils.data import default_collate
 
 from monojsg.schema import FrameRecord, Manifest
 
-from .config import LoaderConfig
+from .config import LoaderConfig, StreamConfig
 from .dataset import ShardStream
 from .loader import ShardLoader
+from .plan import distinct_per_batch, epoch_sequence, rank_correlation
 from .targets import LOADER_COLUMNS, TargetBuilder, decode_image, finish_batch, fit_scale, pad_image, resize_image
-from .testing import repeated_manifest
+from .testing import CountingProxy, repeated_manifest, write_segment_shards
 from .transport import collate
 
 
@@ -125,19 +127,34 @@ def _descendants(pid: int) -> list[int]:
 
 
 class RssSampler:
-    """Peak of (main + descendant processes) RSS, sampled in a thread."""
+    """Peak RSS of the main process plus its descendants, sampled in a thread; also per process.
+
+    ``exclude``: pids left out with their descendants (the local S3 server of the remote phases).
+    ``peak_kb`` is the peak of the sum; ``main_kb`` the main process's peak; ``worker_kb`` the
+    largest peak of any one descendant (a loader worker).
+    """
+
+    exclude: set[int] = set()
 
     def __init__(self, interval: float = 0.05) -> None:
         self.interval = interval
         self.peak_kb = 0
+        self.main_kb = 0
+        self.worker_kb = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         me = os.getpid()
         while not self._stop.is_set():
-            total = _rss_kb(me) + sum(_rss_kb(c) for c in _descendants(me))
-            self.peak_kb = max(self.peak_kb, total)
+            skip = set(self.exclude)
+            for p in list(skip):
+                skip.update(_descendants(p))
+            main = _rss_kb(me)
+            kids = [_rss_kb(c) for c in _descendants(me) if c not in skip]
+            self.peak_kb = max(self.peak_kb, main + sum(kids))
+            self.main_kb = max(self.main_kb, main)
+            self.worker_kb = max([self.worker_kb, *kids])
             self._stop.wait(self.interval)
 
     def __enter__(self) -> RssSampler:
@@ -149,8 +166,11 @@ class RssSampler:
         self._thread.join()
 
 
-def measure(batches: Callable[[], Iterable[Any]], seconds: float) -> dict[str, Any]:
-    """Iterate ``batches()`` (restarted when exhausted) for ``seconds`` after the first batch (raw figures)."""
+def measure(batches: Callable[[], Iterable[Any]], seconds: float, record: list[list[str]] | None = None) -> dict[str, Any]:
+    """Iterate ``batches()`` (restarted when exhausted) for ``seconds`` after the first batch (raw figures).
+
+    ``record``: the frame ids of every batch are appended to it (emission order).
+    """
     t_start = time.perf_counter()
     gaps: list[float] = []
     samples = 0
@@ -163,6 +183,8 @@ def measure(batches: Callable[[], Iterable[Any]], seconds: float) -> dict[str, A
             for batch in batches():
                 got = True
                 now = time.perf_counter()
+                if record is not None:
+                    record.append(list(batch["frame_id"]))
                 if first is None:
                     first = now - t_start
                     t0 = now
@@ -174,7 +196,8 @@ def measure(batches: Callable[[], Iterable[Any]], seconds: float) -> dict[str, A
                     done = True
                     break
             done = done or not got
-    return {"samples": samples, "elapsed": last - t0, "gaps": gaps, "first": first or 0.0, "rss_kb": rss.peak_kb}
+    return {"samples": samples, "elapsed": last - t0, "gaps": gaps, "first": first or 0.0, "rss_kb": rss.peak_kb,
+            "main_kb": rss.main_kb, "worker_kb": rss.worker_kb}
 
 
 def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -192,6 +215,8 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "p95_batch_ms": round(float(np.percentile(g, 95)), 1),
         "first_batch_s": round(float(np.median([r["first"] for r in runs])), 2),
         "peak_rss_mb": round(max(r["rss_kb"] for r in runs) / 1024, 1),
+        "peak_rss_main_mb": round(max(r.get("main_kb", 0) for r in runs) / 1024, 1),
+        "peak_rss_worker_mb": round(max(r.get("worker_kb", 0) for r in runs) / 1024, 1),
     }
 
 
@@ -228,10 +253,13 @@ def cpu_cost(
     return {k: round(cpu[k] / n[k] * 1000, 2) for k in makers}
 
 
-def _stream_batches(shard_dir: Path, cfg: LoaderConfig, workers: int, batch_size: int, transform=None, normalize=True):
-    ds = ShardStream(shard_dir, cfg, shuffle=True, seed=0, transform=transform, rank=0, world_size=1, normalize=False)
+def _stream_batches(shard_dir: str | Path, cfg: LoaderConfig, workers: int, batch_size: int, transform=None,
+                   normalize=True, stream: StreamConfig | None = None):
+    ds = ShardStream(shard_dir, cfg, shuffle=True, seed=0, transform=transform, rank=0, world_size=1, normalize=False,
+                     stream=stream)
     kw = {} if transform is None else {"collate_fn": default_collate}  # the floor: plain stacking of uint8
-    loader = ShardLoader(ds, batch_size=batch_size, num_workers=workers, drop_last=True, normalize=normalize, **kw)
+    loader = ShardLoader(ds, batch_size=batch_size, num_workers=workers, drop_last=True, normalize=normalize,
+                         persistent_workers=(stream or StreamConfig()).persistent_workers, **kw)
     epoch = [0]
 
     def batches():
@@ -239,11 +267,73 @@ def _stream_batches(shard_dir: Path, cfg: LoaderConfig, workers: int, batch_size
         epoch[0] += 1
         return loader
 
+    batches.loader = loader
     return batches, ds.num_frames
 
 
+def shuffle_quality(batches: list[list[str]], frame_index: dict[str, int], segment_of: np.ndarray, batch_size: int,
+                    epoch_frames: int) -> dict[str, float]:
+    """Mean distinct segments (shards) per emitted batch, and |Spearman| of emission vs storage order.
+
+    ``batches``: frame ids per batch as emitted; the rank correlation is taken per epoch
+    (``epoch_frames`` emitted samples, a shorter last run counts if it has ≥ 2 batches).
+    """
+    full = [b for b in batches if len(b) == batch_size]
+    flat = np.asarray([frame_index[f] for b in full for f in b], np.int64)
+    corr = []
+    for lo in range(0, len(flat), epoch_frames):
+        part = flat[lo : lo + epoch_frames]
+        if len(part) >= 2 * batch_size:
+            corr.append(abs(rank_correlation(part)))
+    return {"distinct_segments_per_batch": round(distinct_per_batch(segment_of[flat], batch_size), 2),
+            "abs_rank_correlation": round(float(np.mean(corr)) if corr else 0.0, 3), "batches": len(full)}
+
+
+def shuffle_table(manifest: Manifest, source: ShardStream, batch_size: int, lanes=(1, 2, 4, 8, 16),
+                  blocks=(0, 16, 64), epochs: int = 3) -> list[dict[str, Any]]:
+    """Shuffle quality of the global sequence for several ``(shuffle_row_groups, shuffle_buffer)``.
+
+    From the plan alone (the loader emits exactly that sequence; ``tests/test_datasets_elastic.py``):
+    the figures behind the defaults.
+    """
+    seg = _segments(manifest)[np.repeat(source._rg_shard, source._rg_rows)]
+    out = []
+    for m in lanes:
+        for b in blocks:
+            d, c = [], []
+            for e in range(epochs):
+                seq = epoch_sequence(source._rg_shard, source._rg_rows, 0, e, True, m, b)
+                d.append(distinct_per_batch(seg[seq], batch_size))
+                c.append(abs(rank_correlation(seq)))
+            out.append({"shuffle_row_groups": m, "shuffle_buffer": b, "distinct_segments_per_batch": round(float(np.mean(d)), 2),
+                        "abs_rank_correlation": round(float(np.mean(c)), 3)})
+    return out
+
+
+def _segments(manifest: Manifest) -> np.ndarray:
+    """Segment (source shard file) of every manifest entry: a repeated listing maps onto the same one."""
+    names: dict[str, int] = {}
+    return np.asarray([names.setdefault(Path(s.file).name, len(names)) for s in manifest.shards], np.int64)
+
+
+def row_group_memory(source: ShardStream) -> dict[str, float]:
+    """Mean in-memory size (uncompressed Arrow bytes of the loader's columns) of a row group, and per frame."""
+    total, groups = 0, 0
+    for meta in source.source.meta:
+        for g in range(meta.num_row_groups):
+            rg = meta.row_group(g)
+            groups += 1
+            for c in range(rg.num_columns):
+                col = rg.column(c)
+                if col.path_in_schema.split(".")[0] in LOADER_COLUMNS:
+                    total += col.total_uncompressed_size
+    frames = max(1, source.num_frames)
+    return {"row_group_mb": round(total / max(1, groups) / 1e6, 2), "frame_mb": round(total / frames / 1e6, 3),
+            "frames_per_row_group": round(frames / max(1, groups), 1)}
+
+
 def bench_loader(
-    shard_dir: str | Path,
+    shard_dir: str | Path | None,
     *,
     workers: int = 2,
     batch_size: int = 8,
@@ -254,11 +344,31 @@ def bench_loader(
     grow: int = 10,
     rounds: int = 2,
     cpu_samples: int = 64,
+    stream: StreamConfig | None = None,
+    synthetic_segments: int = 0,
+    segment_frames: int = 48,
+    local_s3: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run the phases and return their figures (see the module docstring)."""
     torch.set_num_threads(1)
-    shard_dir = Path(shard_dir)
+    # Workers are not kept across epochs here: the phases take turns, and idle workers of the other
+    # phases would count in each phase's RSS.
+    stream = StreamConfig(**{**(stream or StreamConfig()).to_dict(), "persistent_workers": False})
+    with tempfile.TemporaryDirectory(prefix="monojsg-bench-") as tmp:
+        if synthetic_segments:
+            shard_dir = Path(tmp) / "segments"
+            log(f"writing Waymo-like shards: {synthetic_segments} segments x {segment_frames} frames, row groups of 16")
+            write_segment_shards(shard_dir, synthetic_segments, segment_frames, 16)
+            cfg = cfg or LoaderConfig(input_size=(192, 640))
+        if shard_dir is None:
+            raise ValueError("give a shard directory or synthetic_segments")
+        return _bench(Path(shard_dir), Path(tmp), workers, batch_size, seconds, kitti_root, cfg, repeat, grow, rounds,
+                      cpu_samples, stream, local_s3, log)
+
+
+def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat, grow, rounds, cpu_samples, stream,
+           local_s3, log) -> dict[str, Any]:
     manifest = Manifest.read(shard_dir)
     if cfg is None:
         cfg = LoaderConfig.waymo() if manifest.dataset == "waymo" else LoaderConfig.kitti()
@@ -274,44 +384,74 @@ def bench_loader(
         "seconds": seconds,
         "rounds": rounds,
         "input_size": list(cfg.input_size),
+        "stream": {k: v for k, v in stream.to_dict().items() if k != "storage_options"},
         "cpu_count": os.cpu_count(),
         "load_avg_start": [round(x, 2) for x in os.getloadavg()],
     }
-    with tempfile.TemporaryDirectory(prefix="monojsg-bench-") as tmp:
-        base = repeated_manifest(shard_dir, Path(tmp) / "base", repeat)
-        big = repeated_manifest(shard_dir, Path(tmp) / "big", repeat * grow)
-        log(f"dataset: {n} frames x{repeat} = {n * repeat} (grown: x{repeat * grow} = {n * repeat * grow}); "
-            f"{workers} workers, batch {batch_size}, {seconds:g} s per phase in {rounds} rounds")
-        pipelines: dict[str, Callable[[], Iterable[Any]]] = {}
-        pipelines["decode_only"], _ = _stream_batches(base, cfg, workers, batch_size, DecodeOnly(cfg))
-        pipelines["loader"], _ = _stream_batches(base, cfg, workers, batch_size)
-        pipelines["loader_uint8"], _ = _stream_batches(base, cfg, workers, batch_size, normalize=False)
-        pipelines[f"loader_x{grow}"], _ = _stream_batches(big, cfg, workers, batch_size)
-        root = kitti_root or manifest.config.get("root_path")
-        if manifest.dataset == "kitti" and root and Path(root).is_dir():
-            frame_ids = [f for s in manifest.shards for f in s.frame_ids]
-            online = OnlineKitti(root, frame_ids, cfg)
-            ol = torch.utils.data.DataLoader(online, batch_size=batch_size, num_workers=workers,
-                                             collate_fn=collate, drop_last=True)
-            pipelines["online"] = lambda: _normalized(ol, cfg)
-        else:
-            log(f"online pipeline skipped: no KITTI tree (give --kitti-root; manifest root_path={root!r})")
-        # the phases take turns (``rounds`` times) so that a change of the machine's load hits all alike
+    base = repeated_manifest(shard_dir, tmp / "base", repeat)
+    big = repeated_manifest(shard_dir, tmp / "big", repeat * grow)
+    base_manifest = Manifest.read(base)
+    log(f"dataset: {n} frames x{repeat} = {n * repeat} (grown: x{repeat * grow} = {n * repeat * grow}); "
+        f"{workers} workers, batch {batch_size}, {seconds:g} s per phase in {rounds} rounds; "
+        f"shuffle_row_groups {stream.shuffle_row_groups}, shuffle_buffer {stream.shuffle_buffer}")
+    pipelines: dict[str, Callable[[], Iterable[Any]]] = {}
+    pipelines["decode_only"], _ = _stream_batches(base, cfg, workers, batch_size, DecodeOnly(cfg), stream=stream)
+    pipelines["loader"], _ = _stream_batches(base, cfg, workers, batch_size, stream=stream)
+    pipelines["loader_uint8"], epoch_frames = _stream_batches(base, cfg, workers, batch_size, normalize=False, stream=stream)
+    pipelines[f"loader_x{grow}"], _ = _stream_batches(big, cfg, workers, batch_size, stream=stream)
+    online = None
+    root = kitti_root or manifest.config.get("root_path")
+    if manifest.dataset == "kitti" and root and Path(root).is_dir():
+        frame_ids = [f for s in manifest.shards for f in s.frame_ids]
+        online = OnlineKitti(root, frame_ids, cfg)
+        ol = torch.utils.data.DataLoader(online, batch_size=batch_size, num_workers=workers,
+                                         collate_fn=collate, drop_last=True)
+        pipelines["online"] = lambda: _normalized(ol, cfg)
+    else:
+        log(f"online pipeline skipped: no KITTI tree (give --kitti-root; manifest root_path={root!r})")
+    ds_base = pipelines["loader"].loader.dataset
+    result["row_group_memory"] = mem = row_group_memory(ds_base)
+    log(f"row group in memory (loader columns, uncompressed): {mem['row_group_mb']} MB = "
+        f"{mem['frames_per_row_group']} frames x {mem['frame_mb']} MB; a worker holds about "
+        f"shuffle_row_groups + read_ahead = {stream.shuffle_row_groups + stream.read_ahead} of them")
+    result["shuffle_table"] = table = shuffle_table(base_manifest, ds_base, batch_size)
+    log("shuffle quality of the global sequence (plan): M = shuffle_row_groups, B = shuffle_buffer")
+    for row in table:
+        log(f"  M {row['shuffle_row_groups']:3d}  B {row['shuffle_buffer']:3d}: {row['distinct_segments_per_batch']:5.2f} "
+            f"distinct segments / batch of {batch_size}, |rank corr| {row['abs_rank_correlation']:.3f}")
+    emitted: list[list[str]] = []
+    with contextlib.ExitStack() as stack:
+        remote = None
+        if local_s3:
+            remote = stack.enter_context(_RemoteShards(base, shard_dir, tmp, log))
+            rstream = StreamConfig(**{**stream.to_dict(), "cache_dir": str(tmp / "cache"),
+                                      "cache_bytes": max(4 * remote.total_bytes, 1 << 20)})  # fmt: skip
+            result["remote"] = remote.cold_epochs(cfg, workers, batch_size, stream, rstream)
+            pipelines["remote_warm"], _ = _stream_batches(remote.uri, cfg, workers, batch_size, normalize=False, stream=rstream)
         raw: dict[str, list[dict[str, Any]]] = {k: [] for k in pipelines}
         for r in range(rounds):
             for name, make in pipelines.items():
-                raw[name].append(measure(make, seconds / rounds))
+                raw[name].append(measure(make, seconds / rounds, emitted if name == "loader_uint8" else None))
                 log(f"  round {r + 1}/{rounds} {name}: {raw[name][-1]['samples']} samples in {raw[name][-1]['elapsed']:.1f} s")
-        phases = {k: summarize(v) for k, v in raw.items()}
-        result["cpu_ms_per_sample"] = cpu_cost(base, cfg, batch_size, cpu_samples,
-                                               online if "online" in pipelines else None, rounds)
-        labels = {"decode_only": "decode-only floor", "loader": "loader", "loader_uint8": "loader, uint8 image (GPU path)", f"loader_x{grow}": f"loader, dataset x{grow}",
-                  "online": "online (KITTI files)"}
-        for k, p in phases.items():
-            log(_fmt(labels[k], p))
+        if remote is not None:
+            result["remote"]["bytes_during_warm_phases"] = remote.proxy.bytes_down - result["remote"]["bytes_after_cold"]
+    phases = {k: summarize(v) for k, v in raw.items()}
+    result["cpu_ms_per_sample"] = cpu_cost(base, cfg, batch_size, cpu_samples, online, rounds)
+    labels = {"decode_only": "decode-only floor", "loader": "loader", "loader_uint8": "loader, uint8 image (GPU path)",
+              f"loader_x{grow}": f"loader, dataset x{grow}", "online": "online (KITTI files)",
+              "remote_warm": "remote s3://, cache warm"}
+    for k, p in phases.items():
+        log(_fmt(labels[k], p))
     result["phases"] = phases
+    frame_index = {f: i for i, f in enumerate(f for s in base_manifest.shards for f in s.frame_ids)}
+    seg = _segments(base_manifest)[np.repeat(np.arange(len(base_manifest.shards)), [s.num_rows for s in base_manifest.shards])]
+    result["shuffle"] = sq = shuffle_quality(emitted, frame_index, seg, batch_size, epoch_frames)
+    log(f"shuffle quality as emitted (loader, uint8 phase, {sq['batches']} batches): {sq['distinct_segments_per_batch']} "
+        f"distinct segments per batch of {batch_size} ({len(set(seg.tolist()))} segments), |rank correlation| emission vs "
+        f"storage {sq['abs_rank_correlation']}; peak RSS per worker {phases['loader']['peak_rss_worker_mb']} MB, "
+        f"main {phases['loader']['peak_rss_main_mb']} MB")
     result["bytes_per_sample"] = {"shards": int(_loader_bytes(manifest.shard_paths(shard_dir)) / max(1, n))}
-    if "online" in phases:
+    if online is not None:
         result["bytes_per_sample"]["kitti_files"] = int(online.bytes_per_frame())
     lo, fl = phases["loader"]["samples_per_s"], phases["decode_only"]["samples_per_s"]
     result["loader_vs_decode_only"] = round(lo / fl, 3) if fl else None
@@ -336,12 +476,73 @@ def bench_loader(
     b = result["bytes_per_sample"]
     log(f"bytes read per sample: shards {b['shards'] / 1e6:.2f} MB"
         + (f", KITTI files {b['kitti_files'] / 1e6:.2f} MB (online)" if "kitti_files" in b else ""))
+    if "remote_warm" in phases:
+        rem = result["remote"]
+        lu = phases["loader_uint8"]["samples_per_s"]
+        rem["warm_vs_local"] = round(phases["remote_warm"]["samples_per_s"] / lu, 3) if lu else None
+        log(f"remote (local S3 server, bytes counted on the wire): warm cache {phases['remote_warm']['samples_per_s']} "
+            f"samples/s = {rem['warm_vs_local']} x local (uint8 path); first epoch with a cold cache read "
+            f"{rem['cold_cache']['bytes'] / 1e6:.2f} MB = {rem['cold_cache']['vs_total']} x the shards' "
+            f"{rem['total_bytes'] / 1e6:.2f} MB (construction included); without a cache "
+            f"{rem['no_cache']['vs_total']} x ({workers} workers read the row groups they need); "
+            f"{rem['bytes_during_warm_phases']} B over the wire while warm")
     log(f"loader / decode-only = {result['loader_vs_decode_only']} (uint8 GPU path: {result['loader_uint8_vs_decode_only']})"
         + (f"; loader / online = {result['loader_vs_online']} (uint8: {result['loader_uint8_vs_online']}; "
            f"ceiling, decode-only / online = {result['decode_only_vs_online']})" if "loader_vs_online" in result else "")
         + f"; peak RSS x{grow} data / x1 = {result[f'rss_growth_x{grow}']}"
         + f"; load average {result['load_avg_start']} -> {result['load_avg_end']} on {os.cpu_count()} CPUs (shared: figures are pessimistic)")
     return result
+
+
+class _RemoteShards:
+    """The bench's shards on a local S3-compatible server behind a :class:`CountingProxy`."""
+
+    def __init__(self, base: Path, shard_dir: Path, tmp: Path, log: Callable[[str], None]) -> None:
+        self.base, self.shard_dir, self.tmp, self.log = base, shard_dir, tmp, log
+
+    def __enter__(self) -> _RemoteShards:
+        from monojsg import storage
+        from monojsg.testing import LocalS3Server, patched_env
+
+        self._stack = contextlib.ExitStack()
+        self.server = self._stack.enter_context(LocalS3Server())
+        RssSampler.exclude = {self.server._proc.pid} if self.server._proc is not None else set()
+        self.proxy = self._stack.enter_context(CountingProxy("127.0.0.1", self.server.port))
+        self._stack.enter_context(patched_env({**self.server.env(), "AWS_ENDPOINT_URL": self.proxy.endpoint}))
+        bucket = self.server.create_bucket("monojsg-bench")
+        self.uri = f"{bucket}/shards"
+        m = Manifest.read(self.base)
+        files = {Path(s.file).name: Path(s.file) for s in m.shards}
+        for name, path in files.items():
+            storage.write_bytes(storage.join(self.uri, name), path.read_bytes())
+        for s in m.shards:
+            s.file = Path(s.file).name
+        m.write(self.uri)
+        self.total_bytes = sum(p.stat().st_size for p in files.values())
+        self.log(f"remote: {len(files)} shard files ({self.total_bytes / 1e6:.2f} MB) on a local S3 server "
+                 f"({self.server.endpoint}), read through a byte-counting proxy")
+        return self
+
+    def cold_epochs(self, cfg, workers, batch_size, stream, rstream) -> dict[str, Any]:
+        """One epoch without a cache, one with a cold cache: bytes over the wire (construction included) and time."""
+        out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes}
+        for key, sc in (("no_cache", stream), ("cold_cache", rstream)):
+            self.proxy.reset()
+            t = time.perf_counter()
+            batches, _ = _stream_batches(self.uri, cfg, workers, batch_size, normalize=False,
+                                         stream=StreamConfig(**{**sc.to_dict(), "persistent_workers": False}))
+            samples = sum(len(b["frame_id"]) for b in batches())
+            dt = time.perf_counter() - t
+            out[key] = {"bytes": self.proxy.bytes_down, "vs_total": round(self.proxy.bytes_down / self.total_bytes, 3),
+                        "samples": samples, "seconds": round(dt, 2), "requests": self.proxy.connections}
+            self.log(f"  remote first epoch, {key.replace('_', ' ')}: {samples} samples in {dt:.1f} s, "
+                     f"{self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shards")
+        out["bytes_after_cold"] = self.proxy.bytes_down
+        return out
+
+    def __exit__(self, *exc: object) -> None:
+        RssSampler.exclude = set()
+        self._stack.close()
 
 
 def _finish(batch: dict[str, Any], cfg: LoaderConfig) -> dict[str, Any]:
