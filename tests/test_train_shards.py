@@ -26,7 +26,8 @@ def _args(tiny_shards, work, *extra):
             f"data.val_shards={tiny_shards / 'val'}", "data.loader.input_size=[64,256]", "data.batch_size=2",
             "data.num_workers=0", "data.val_batch_size=2", "model.heads.head_conv=8",
             "model.backbone.channels=[8,8,16,16,32,32]", "train.log_every=1", "train.progress=false",
-            "train.tensorboard=true", "optim.warmup_iters=1", *extra]  # fmt: skip
+            "train.tensorboard=true", "optim.warmup_iters=1", "data.loader.shuffle_row_groups=2",
+            "data.loader.shuffle_buffer=4", *extra]  # fmt: skip
 
 
 def test_cli_train_on_shards_with_validation_and_resume(tiny_shards, tmp_path, capsys):
@@ -47,7 +48,8 @@ def test_cli_train_on_shards_with_validation_and_resume(tiny_shards, tmp_path, c
     assert "Car AP_R40@" in (vdir / "report.txt").read_text()
     assert (work / "config.yaml").is_file() and list((work / "tb").iterdir())
     ck = torch.load(work / "last.pt", weights_only=True)
-    assert ck["loader"]["batches_consumed"] == 1 and ck["epoch"] == 1  # 4 frames / batch 2: epoch 1, batch 1
+    assert ck["loader"]["position"] == 2 and ck["epoch"] == 1  # 4 frames / batch 2: epoch 1, batch 1
+    assert ck["loader"]["shuffle_row_groups"] == 2 and ck["loader"]["shuffle_buffer"] == 4  # from data.loader
     # continue the same run to 4 iterations
     assert main(_args(tiny_shards, work, "train.max_iters=4", "train.ckpt_every=2") + ["--resume"]) == 0
     log = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]

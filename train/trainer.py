@@ -272,13 +272,11 @@ class Trainer:
         self.iteration = int(ck["iteration"])
         self.epoch = int(ck["epoch"])
         if ck.get("loader") is not None and hasattr(self.train_loader, "load_state_dict"):
-            if ck.get("world_size", 1) != self.dist.world_size:
-                warnings.warn("resuming with a different world size: the loader restarts the epoch", stacklevel=2)
-            else:
-                if hasattr(self.train_loader, "set_epoch"):
-                    self.train_loader.set_epoch(self.epoch)
-                self.train_loader.load_state_dict(ck["loader"])
-                self._loader_restored = True
+            # the shard loader resumes on any world size / workers / batch size (a global position)
+            if hasattr(self.train_loader, "set_epoch"):
+                self.train_loader.set_epoch(self.epoch)
+            self.train_loader.load_state_dict(ck["loader"])
+            self._loader_restored = True
         set_rng_state(ck["rng"])
         self._print(f"resumed from {path} at iteration {self.iteration} (epoch {self.epoch})")
 
