@@ -484,7 +484,7 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
             f"samples/s = {rem['warm_vs_local']} x local (uint8 path); first epoch with a cold cache read "
             f"{rem['cold_cache']['bytes'] / 1e6:.2f} MB = {rem['cold_cache']['vs_total']} x the shards' "
             f"{rem['total_bytes'] / 1e6:.2f} MB (construction included); without a cache "
-            f"{rem['no_cache']['vs_total']} x ({workers} workers read the row groups they need); "
+            f"{rem['no_cache']['vs_listed']} x the bytes the manifest lists ({workers} workers read the row groups they need); "
             f"{rem['bytes_during_warm_phases']} B over the wire while warm")
     log(f"loader / decode-only = {result['loader_vs_decode_only']} (uint8 GPU path: {result['loader_uint8_vs_decode_only']})"
         + (f"; loader / online = {result['loader_vs_online']} (uint8: {result['loader_uint8_vs_online']}; "
@@ -519,13 +519,14 @@ class _RemoteShards:
             s.file = Path(s.file).name
         m.write(self.uri)
         self.total_bytes = sum(p.stat().st_size for p in files.values())
+        self.listed_bytes = sum(Path(s).stat().st_size for s in Manifest.read(self.base).shard_paths(self.base))
         self.log(f"remote: {len(files)} shard files ({self.total_bytes / 1e6:.2f} MB) on a local S3 server "
                  f"({self.server.endpoint}), read through a byte-counting proxy")
         return self
 
     def cold_epochs(self, cfg, workers, batch_size, stream, rstream) -> dict[str, Any]:
         """One epoch without a cache, one with a cold cache: bytes over the wire (construction included) and time."""
-        out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes}
+        out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes, "listed_bytes": self.listed_bytes}
         for key, sc in (("no_cache", stream), ("cold_cache", rstream)):
             self.proxy.reset()
             t = time.perf_counter()
@@ -534,9 +535,12 @@ class _RemoteShards:
             samples = sum(len(b["frame_id"]) for b in batches())
             dt = time.perf_counter() - t
             out[key] = {"bytes": self.proxy.bytes_down, "vs_total": round(self.proxy.bytes_down / self.total_bytes, 3),
+                        "vs_listed": round(self.proxy.bytes_down / self.listed_bytes, 3),
                         "samples": samples, "seconds": round(dt, 2), "requests": self.proxy.connections}
             self.log(f"  remote first epoch, {key.replace('_', ' ')}: {samples} samples in {dt:.1f} s, "
-                     f"{self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shards")
+                     f"{self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shard files"
+                     + (f" ({out[key]['vs_listed']} x the {self.listed_bytes / 1e6:.1f} MB the manifest lists)"
+                        if self.listed_bytes != self.total_bytes else ""))
         out["bytes_after_cold"] = self.proxy.bytes_down
         return out
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,7 +24,7 @@ from monojsg.schema import FrameRecord, ShardError, table_to_records
 
 from .config import LoaderConfig, StreamConfig
 from .plan import epoch_sequence, position_after, positions, rank_batches, rng, worker_batches
-from .source import RowGroupReader, ShardSource
+from .source import RowGroupReader, ShardSource, shard_uri
 from .targets import LOADER_COLUMNS, SampleError, TargetBuilder
 from .transport import LoaderErrorItem
 
@@ -303,16 +302,17 @@ class ShardFrames(torch.utils.data.Dataset):
     ``frames.index_of(frame_id)``, ``frames.frame_ids``.
     """
 
-    def __init__(self, shard_dir: str | Path, cfg: LoaderConfig | None = None, *, augment: bool = False, seed: int = 0) -> None:
+    def __init__(self, shard_dir: str | os.PathLike[str], cfg: LoaderConfig | None = None, *, augment: bool = False,
+                 seed: int = 0, storage_options: dict[str, Any] | None = None) -> None:
         from monojsg.schema import ShardReader
 
-        self.root = Path(shard_dir)
+        self.root = os.fspath(shard_dir)
         self.cfg = cfg or LoaderConfig()
         self.builder = TargetBuilder(self.cfg)
         self.augment = augment
         self.seed = seed
         try:
-            self.reader = ShardReader(self.root, columns=LOADER_COLUMNS)
+            self.reader = ShardReader(self.root, columns=LOADER_COLUMNS, storage_options=storage_options)
         except FileNotFoundError as exc:
             raise ShardError(f"{exc.filename}: shard file is missing") from None
         self._ends = np.cumsum([s.num_rows for s in self.reader.manifest.shards])
@@ -324,9 +324,9 @@ class ShardFrames(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.reader)
 
-    def _shard_path(self, i: int) -> Path:
+    def _shard_path(self, i: int) -> str:
         si = int(np.searchsorted(self._ends, i, side="right"))
-        return self.root / self.reader.manifest.shards[si].file
+        return shard_uri(self.root, self.reader.manifest.shards[si].file)
 
     def record(self, i: int) -> FrameRecord:
         try:
