@@ -134,3 +134,35 @@ def test_resume_rejects_another_sequence(shards):
         other.load_state_dict(state)
     with pytest.raises(ValueError, match="no 'position'"):
         ld.load_state_dict({"epoch": 0, "batches_consumed": 3})
+
+
+def _frame_id(rec, rng):
+    return {"frame_id": rec.frame_id}
+
+
+def test_waymo_like_batches_mix_segments(tmp_path):
+    from monojsg.datasets import ShardLoader
+    from monojsg.datasets.testing import write_segment_shards
+
+    m = write_segment_shards(tmp_path, 16, 32, row_group_frames=16, width=120, height=40, per_face=2)
+    segment = {f: si for si, s in enumerate(m.shards) for f in s.frame_ids}
+    ds = ShardStream(tmp_path, CFG, seed=0, rank=0, world_size=1, transform=_frame_id)  # default M, B
+    loader = ShardLoader(ds, batch_size=8, num_workers=2, drop_last=True)
+    batches = [b["frame_id"] for b in loader]
+    assert len(batches) == 16 * 32 // 8
+    assert np.mean([len({segment[f] for f in b}) for b in batches]) >= 6
+    assert [f for b in batches for f in b] == [f"{i:06d}" for i in ds.sequence(0)]  # emitted = the plan
+
+
+def test_bench_loader_prints_shuffle_remote_and_floor(tmp_path):
+    pytest.importorskip("moto")
+    from monojsg.datasets.bench import bench_loader
+
+    lines: list[str] = []
+    res = bench_loader(None, workers=1, batch_size=4, seconds=0.2, rounds=1, grow=2, cpu_samples=8, repeat=1,
+                       synthetic_segments=4, segment_frames=16, local_s3=True, log=lines.append)  # fmt: skip
+    text = "\n".join(lines)
+    assert "distinct segments per batch" in text and "peak RSS per worker" in text and "x local" in text
+    assert res["shuffle"]["distinct_segments_per_batch"] >= 3.5  # 4 segments
+    assert res["remote"]["cold_cache"]["vs_total"] < 1.1 and res["remote"]["no_cache"]["bytes"] > 0
+    assert res["loader_uint8_vs_decode_only"] > 0 and res["row_group_memory"]["frames_per_row_group"] == 16
