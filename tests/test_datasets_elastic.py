@@ -166,3 +166,43 @@ def test_bench_loader_prints_shuffle_remote_and_floor(tmp_path):
     assert res["shuffle"]["distinct_segments_per_batch"] >= 3.5  # 4 segments
     assert res["remote"]["cold_cache"]["vs_total"] < 1.1 and res["remote"]["no_cache"]["bytes"] > 0
     assert res["loader_uint8_vs_decode_only"] > 0 and res["row_group_memory"]["frames_per_row_group"] == 16
+
+
+def _pid(rec, rng):
+    import os
+
+    return {"frame_id": rec.frame_id, "pid": torch.tensor(os.getpid())}
+
+
+def test_workers_persist_across_epochs_and_follow_set_epoch(shards):
+    from monojsg.datasets import ShardLoader
+
+    ds = ShardStream(shards, CFG, seed=5, rank=0, world_size=1, transform=_pid)
+    loader = ShardLoader(ds, batch_size=4, num_workers=2)
+    pids, orders = [], []
+    for epoch in (0, 1, 0):
+        loader.set_epoch(epoch)
+        batches = list(loader)
+        pids.append({int(p) for b in batches for p in b["pid"]})
+        orders.append([f for b in batches for f in b["frame_id"]])
+    assert len(pids[0]) == 2 and pids[0] == pids[1] == pids[2]  # the same two worker processes
+    assert orders[1] == [f"{i:06d}" for i in ds.sequence(1)] and orders[2] == orders[0] != orders[1]
+
+
+def test_training_loader_normalises_on_cuda_by_default(shards, monkeypatch):
+    from monojsg.train import data
+    from monojsg.train.config import ExperimentConfig
+    from monojsg.train.distributed import DistInfo
+
+    cfg = ExperimentConfig()
+    cfg.data.train_shards = str(shards)
+    cfg.data.loader = {"input_size": [64, 160], "shuffle_row_groups": 3, "shuffle_buffer": 5}
+    cfg.data.num_workers = 0
+    loader = data.build_loader(cfg, "train", DistInfo())
+    assert loader.device is None and loader.dataset.stream.shuffle_row_groups == 3
+    assert loader.dataset.stream.shuffle_buffer == 5
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    loader = data.build_loader(cfg, "train", DistInfo(rank=0, world_size=1, local_rank=1))
+    assert loader.device == torch.device("cuda", 1)  # the uint8 image is normalised on the GPU
+    cfg.data.loader = {**cfg.data.loader, "normalize_on_device": False}
+    assert data.build_loader(cfg, "train", DistInfo()).device is None

@@ -7,7 +7,7 @@ import os
 
 import pytest
 import torch
-from monojsg.datasets import LoaderConfig, ShardCache, StreamConfig, build_loader
+from monojsg.datasets import LoaderConfig, ShardCache, ShardFrames, StreamConfig, build_loader
 from monojsg.datasets.testing import CountingProxy, upload_shards, write_synthetic_shards
 
 from monojsg.schema import Manifest, ShardError
@@ -50,6 +50,9 @@ def test_loader_streams_shards_from_s3(local_shards, s3_env):
     expected = _order(local, 1)
     assert _order(remote, 1) == expected
     assert sorted(f for f, _ in expected) == [f"{i:06d}" for i in range(NUM_FRAMES)]
+    frames, ref = ShardFrames(uri, CFG), ShardFrames(local_shards, CFG)  # map-style access on the URI too
+    assert frames.frame_ids == ref.frame_ids
+    torch.testing.assert_close(frames[7]["heatmap"], ref[7]["heatmap"])
 
 
 def test_cache_reads_each_shard_once_over_http(local_shards, s3_env, tmp_path, monkeypatch):
