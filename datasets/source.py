@@ -35,6 +35,8 @@ def shard_uri(root: str, file: str) -> str:
     return storage.join(root, file)
 
 
+#: Threads reading the footers of remote shards at construction.
+FOOTER_THREADS = 16
 #: Parquet's trailer: 4-byte little-endian footer length + the magic.
 _PARQUET_MAGIC = b"PAR1"
 
@@ -90,31 +92,41 @@ class ShardSource:
         self.open_files = max(1, int(open_files))
         self.files: list[ShardFile] = []
         self.meta: list[pq.FileMetaData] = []
-        for entry in self.manifest.shards:
-            uri = shard_uri(self.root, entry.file)
-            try:
-                with storage.open_input(uri, self.storage_options) as f:
-                    size = f.size()
-                    if entry.num_bytes is not None and size != entry.num_bytes:
-                        raise ShardError(f"{uri}: {size} bytes, the manifest says {entry.num_bytes}; "
-                                         "the shard was changed or truncated")  # fmt: skip
-                    meta = read_footer(f, size)
-            except storage.StorageError as exc:
-                if getattr(exc, "errno", None) == 2:
-                    raise ShardError(f"{uri}: shard file listed in {self.manifest_uri} is missing") from None
-                raise ShardError(f"{uri}: cannot read ({exc})") from None
-            except (OSError, pa.ArrowInvalid, ValueError) as exc:
-                raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
-            check_schema_version(uri, meta.schema.to_arrow_schema())
-            if meta.num_rows != entry.num_rows:
-                raise ShardError(f"{uri}: {meta.num_rows} rows, the manifest says {entry.num_rows}")
-            self.files.append(ShardFile(uri, entry.sha256, size, storage.is_local(uri)))
+        remote = any(not storage.is_local(shard_uri(self.root, e.file)) for e in self.manifest.shards)
+        if remote and len(self.manifest.shards) > 1:  # footers of an object store: latency-bound, in parallel
+            with ThreadPoolExecutor(max_workers=FOOTER_THREADS, thread_name_prefix="monojsg-footer") as pool:
+                probed = list(pool.map(self._probe, self.manifest.shards))
+        else:
+            probed = [self._probe(e) for e in self.manifest.shards]
+        for f, meta in probed:
+            self.files.append(f)
             self.meta.append(meta)
         self.cache = None
         if cache_dir is not None and any(not f.local for f in self.files):
             self.cache = ShardCache(cache_dir, cache_bytes, self.storage_options)
         self._open: OrderedDict[int, pq.ParquetFile] = OrderedDict()
         self._pid = os.getpid()
+
+    def _probe(self, entry: Any) -> tuple[ShardFile, pq.FileMetaData]:
+        """One manifest entry's file: size (checked against ``num_bytes``), footer, schema version, rows."""
+        uri = shard_uri(self.root, entry.file)
+        try:
+            with storage.open_input(uri, self.storage_options) as f:
+                size = f.size()
+                if entry.num_bytes is not None and size != entry.num_bytes:
+                    raise ShardError(f"{uri}: {size} bytes, the manifest says {entry.num_bytes}; "
+                                     "the shard was changed or truncated")  # fmt: skip
+                meta = read_footer(f, size)
+        except storage.StorageError as exc:
+            if getattr(exc, "errno", None) == 2:
+                raise ShardError(f"{uri}: shard file listed in {self.manifest_uri} is missing") from None
+            raise ShardError(f"{uri}: cannot read ({exc})") from None
+        except (OSError, pa.ArrowInvalid, ValueError) as exc:
+            raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
+        check_schema_version(uri, meta.schema.to_arrow_schema())
+        if meta.num_rows != entry.num_rows:
+            raise ShardError(f"{uri}: {meta.num_rows} rows, the manifest says {entry.num_rows}")
+        return ShardFile(uri, entry.sha256, size, storage.is_local(uri)), meta
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_open": OrderedDict()}
