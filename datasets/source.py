@@ -210,10 +210,10 @@ class RowGroupReader:
         return fut
 
     def get(self, key: tuple[int, int]) -> pa.Table:
+        """The table of ``key`` — the next key of the schedule — and the next ``depth`` keys put in flight."""
         fut = self._submit(key)
-        while self._next < len(self._order) and self._order[self._next] != key:
+        if self._next < len(self._order) and self._order[self._next] == key:
             self._next += 1
-        self._next += 1
         for k in self._order[self._next : self._next + self.depth]:
             self._submit(k)
         try:
