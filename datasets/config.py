@@ -128,10 +128,11 @@ class LoaderConfig:
 
 
 #: Row groups open side by side in the epoch's global sequence (``shuffle_row_groups``, ``M``).
-#: Chosen by measurement (``monojsg bench loader`` prints the table): on Waymo-like shards
-#: (16 segments, row groups of 16 consecutive frames) 8 lanes give ~7.8 distinct segments per batch
-#: of 8 (the most a batch of 8 can have), 4 give 4, 16 give ~7.4 (16 lanes cannot always hold 16
-#: different segments near the end of an epoch); memory grows with ``M``.
+#: Chosen by measurement (``monojsg bench loader --synthetic-segments 16`` prints the table): on
+#: Waymo-like shards (16 segments, row groups of 16 consecutive frames) batches of 8 hold 1, 2, 4
+#: distinct segments with M = 1, 2, 4 and 7.8–8.0 with M = 8 (the most a batch of 8 can hold);
+#: M = 16 gives no more (7.4–8.0: 16 lanes cannot always hold 16 different segments near the end of
+#: an epoch) and doubles the memory (about M + read_ahead row groups per worker).
 DEFAULT_SHUFFLE_ROW_GROUPS = 8
 #: Block-shuffle size (positions) applied on top of the lanes (``shuffle_buffer``, ``B``); 0 is off.
 #: The lanes already deal one row of every open row group per ``M`` positions in a random order;

@@ -25,6 +25,7 @@ from monojsg.geometry import flip_image, noc_to_camera, project
 from monojsg.schema import SCHEMA_VERSION_KEY, Manifest, ShardEntry, ShardError, write_shard
 
 torch.set_num_threads(1)
+pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")
 
 CFG = LoaderConfig(input_size=(96, 320))
 NUM_FRAMES = 21  # 3 shards (8, 8, 5), row groups of 3: uneven everywhere
