@@ -30,7 +30,15 @@ from .config import (
 )
 from .dataset import ShardFrames, ShardStream
 from .loader import ShardLoader, build_loader
-from .plan import distinct_per_batch, epoch_sequence, position_after, rank_batches, rank_correlation, worker_batches
+from .plan import (
+    distinct_per_batch,
+    epoch_sequence,
+    max_open,
+    position_after,
+    rank_batches,
+    rank_correlation,
+    worker_batches,
+)
 from .source import ShardSource
 from .targets import (
     LOADER_COLUMNS,

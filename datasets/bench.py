@@ -42,7 +42,7 @@ from monojsg.schema import FrameRecord, Manifest
 from .config import LoaderConfig, StreamConfig
 from .dataset import ShardStream
 from .loader import ShardLoader
-from .plan import distinct_per_batch, epoch_sequence, rank_correlation
+from .plan import distinct_per_batch, epoch_sequence, max_open, positions, rank_correlation, worker_batches
 from .targets import LOADER_COLUMNS, TargetBuilder, decode_image, finish_batch, fit_scale, pad_image, resize_image
 from .testing import CountingProxy, repeated_manifest, write_segment_shards
 from .transport import collate
@@ -414,6 +414,13 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
     log(f"row group in memory (loader columns, uncompressed): {mem['row_group_mb']} MB = "
         f"{mem['frames_per_row_group']} frames x {mem['frame_mb']} MB; a worker holds about "
         f"shuffle_row_groups + read_ahead = {stream.shuffle_row_groups + stream.read_ahead} of them")
+    rg_of = np.repeat(np.arange(len(ds_base._rg_rows)), ds_base._rg_rows)
+    seq = ds_base.sequence(0)
+    held = [max_open(rg_of[seq[positions(worker_batches(ds_base.batches(0), w, max(1, workers)))]])
+            for w in range(max(1, workers))]  # fmt: skip
+    result["row_groups_held_per_worker"] = max(held)
+    log(f"row groups a worker holds at once (plan, epoch 0): at most {max(held)} "
+        f"(shuffle_row_groups {stream.shuffle_row_groups}, + read_ahead {stream.read_ahead} in flight)")
     result["shuffle_table"] = table = shuffle_table(base_manifest, ds_base, batch_size)
     log("shuffle quality of the global sequence (plan): M = shuffle_row_groups, B = shuffle_buffer")
     for row in table:

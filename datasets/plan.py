@@ -208,3 +208,17 @@ def rank_correlation(emitted: np.ndarray) -> float:
     ranks = np.empty(len(x), np.float64)
     ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
     return float(np.corrcoef(np.arange(len(x), dtype=np.float64), ranks)[0, 1])
+
+
+def max_open(groups: np.ndarray) -> int:
+    """Most groups (e.g. row groups) held at once by a reader of ``groups`` in this order, if it
+    holds each from its first to its last occurrence: the memory bound of a worker, in row groups."""
+    g = np.asarray(groups, np.int64)
+    if len(g) == 0:
+        return 0
+    uniq, first = np.unique(g, return_index=True)
+    last = len(g) - 1 - np.unique(g[::-1], return_index=True)[1]
+    ev = np.zeros(len(g) + 1, np.int64)
+    np.add.at(ev, first, 1)
+    np.add.at(ev, last + 1, -1)
+    return int(np.cumsum(ev).max())

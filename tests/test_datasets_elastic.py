@@ -126,6 +126,22 @@ def test_sequence_mixes_segments_and_forgets_storage_order():
     assert not np.array_equal(seq, epoch_sequence(shard, rows, seed=0, epoch=1, shuffle=True, lanes=8, block=0))
 
 
+def test_a_worker_holds_at_most_m_row_groups():
+    from monojsg.datasets.plan import max_open, positions, worker_batches
+
+    rows = np.tile([16] * 12 + [6], 20)  # 20 Waymo-like segments of 198 frames, row groups of 16 (+ a short last one)
+    shard = np.repeat(np.arange(20), 13)
+    rg_of = np.repeat(np.arange(len(rows)), rows)
+    for lanes in (4, 8, 16):
+        seq = epoch_sequence(shard, rows, seed=3, epoch=0, shuffle=True, lanes=lanes, block=0)
+        assert max_open(rg_of[seq]) == lanes
+        for world, workers, batch in ((1, 2, 8), (2, 2, 8), (4, 3, 4)):
+            for r in range(world):
+                for w in range(workers):
+                    mine = worker_batches(rank_batches(len(seq), 0, r, world, batch, True, True), w, workers)
+                    assert max_open(rg_of[seq[positions(mine)]]) <= lanes
+
+
 def test_resume_rejects_another_sequence(shards):
     ld = _loaders(shards, 1, 0, 4)[0]
     state = ld.state_dict()
