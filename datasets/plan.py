@@ -36,9 +36,14 @@ import heapq
 
 import numpy as np
 
-#: Salts separating the random streams of one epoch.
-_RG_SALT = 0
-_ROW_SALT = 0x9E3779B1
+#: Last words of the keys of an epoch's plan streams, ``rng(seed, epoch, salt)``. They must be
+#: non-zero: ``SeedSequence`` ignores trailing zero words (``[s, e, 0]`` seeds exactly like
+#: ``[s, e]``), and must not be a frame index, since augmentation draws from ``rng(seed, epoch,
+#: frame)`` (a frame index reaches them only beyond 6·10⁸ frames). The values are arbitrary
+#: recognisable 32-bit words (golden-ratio, xorshift and fast-inverse-square-root constants); changing
+#: one changes every shuffle order (``tests/test_loader_seeds.py`` checks the separation).
+_RG_SALT = 0x9E3779B9
+_ROW_SALT = 0x2545F491
 _BLOCK_SALT = 0x5F3759DF
 
 
