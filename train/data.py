@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import torch
@@ -62,7 +63,9 @@ def build_loader(cfg: ExperimentConfig, split: str, dist_info: DistInfo) -> Any:
     if split == "val":
         if not d.val_shards:
             raise ConfigError("data.val_shards is not set")
+        # validation runs now and then: its workers do not wait (holding memory) through training
+        val_stream = dataclasses.replace(sc, persistent_workers=False)
         return build_shard_loader(d.val_shards, lc, batch_size=d.val_batch_size, num_workers=d.num_workers,
                                   shuffle=False, seed=cfg.seed, rank=0, world_size=1, augment=False,
-                                  drop_last=False, stream=sc, device=device)  # fmt: skip
+                                  drop_last=False, stream=val_stream, device=device)  # fmt: skip
     raise ValueError(f"unknown split {split!r}")
