@@ -441,6 +441,8 @@ def test_extra_count_columns_pass_through(synth_shards, tmp_path):
     for e in man.shards:
         t = pq.read_table(synth_shards / e.file)
         doubled = [[2 * v for v in row] for row in t.column("obj_num_lidar_points").to_pylist()]
+        if "obj_num_lidar_points_in_box" in t.column_names:  # the schema's own column (Waymo's count)
+            t = t.drop_columns(["obj_num_lidar_points_in_box"])
         t = t.append_column("obj_num_lidar_points_in_box", pa.array(doubled, pa.list_(pa.int32())))
         pq.write_table(t.replace_schema_metadata(pq.read_schema(synth_shards / e.file).metadata), d / e.file)
         entries.append(ShardEntry(e.file, e.frame_ids, e.num_rows, sha256_file(d / e.file)))

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
 
 import pyarrow.parquet as pq
 
+from monojsg import storage
 from monojsg.schema import Manifest
 
 from .aggregate import ChangeTracker, SetAggregates
@@ -19,6 +21,9 @@ IMG_DIR = "img"
 
 
 def _name(root: str | Path) -> str:
+    if not storage.is_local(root):
+        parts = os.fspath(root).rstrip("/").rsplit("/", 2)
+        return "/".join(parts[-2:]) if parts[-1] == "shards" else parts[-1]
     p = Path(root).resolve()
     return p.name if p.name not in ("", "shards") else f"{p.parent.name}/{p.name}"
 

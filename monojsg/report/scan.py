@@ -4,6 +4,7 @@ whatever the number of frames."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from monojsg.schema import Manifest, ShardError, check_schema_version
+from monojsg import storage
+from monojsg.schema import Manifest, ShardError, open_shard
 
 from .aggregate import ChangeTracker, SetAggregates
 from .tables import LIDAR_COLUMN, TABLE_COLUMNS, extra_count_columns, row_group_tables, skipped_frames_table
@@ -28,15 +30,17 @@ class RowGroup:
 
 def iter_row_groups(root: str | Path, columns: list[str]) -> Iterator[RowGroup]:
     """Every row group of the shard set in manifest order, projected to ``columns`` (those present)."""
-    root = Path(root)
+    root = os.fspath(root)
     man = Manifest.read(root)
     first = 0
     for entry in man.shards:
-        path = root / entry.file
-        if not path.exists():
-            raise ShardError(f"{path}: shard file listed in the manifest is missing")
-        check_schema_version(path)
-        pf = pq.ParquetFile(path)
+        path = storage.join(root, entry.file)
+        try:
+            pf = open_shard(path, expected_bytes=entry.num_bytes)
+        except ShardError as exc:
+            if "not found" in str(exc):
+                raise ShardError(f"{path}: shard file listed in the manifest is missing") from None
+            raise
         have = [c for c in columns if c in pf.schema_arrow.names]
         for rg in range(pf.metadata.num_row_groups):
             t = pf.read_row_group(rg, columns=have)
@@ -84,8 +88,8 @@ def scan_shard_set(
     extras: list[str] = []
     if man.shards:
         try:
-            extras = extra_count_columns(pq.read_schema(Path(root) / man.shards[0].file).names)
-        except (OSError, pa.ArrowInvalid):
+            extras = extra_count_columns(open_shard(storage.join(root, man.shards[0].file)).schema_arrow.names)
+        except ShardError:
             pass  # iter_row_groups names the file and the problem
     cols = list(TABLE_COLUMNS) + ([LIDAR_COLUMN] if with_lidar else []) + extras
     sinks = None
@@ -101,7 +105,7 @@ def scan_shard_set(
             try:
                 t = row_group_tables(rg.table, rg.shard, rg.index, rg.first_frame, with_lidar, extras)
             except (pa.ArrowInvalid, ValueError, IndexError) as exc:
-                raise ShardError(f"{Path(root) / rg.shard}: row group {rg.index}: cannot be tabulated ({exc})") from exc
+                raise ShardError(f"{storage.join(root, rg.shard)}: row group {rg.index}: cannot be tabulated ({exc})") from exc
             agg.add(t.objects, t.frames)
             if change_tracker is not None:
                 change_tracker.add(t.objects)
