@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from monojsg.preprocessing.job import JobError
+from monojsg.preprocessing.engine import JobError
 from monojsg.preprocessing.kitti import inspect_image, preprocess_kitti, resolve_split
 
 from monojsg.cli import main as cli_main
-from monojsg.geometry import noc_to_camera, project
+from monojsg.geometry import DataFormatError, noc_to_camera, project
 from monojsg.schema import Manifest, ShardReader, rle_to_mask
 
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]
@@ -154,8 +154,13 @@ BAD_CASES = {
                     r"calib/000003\.txt: missing P2"),
     "velodyne_size": ("000004", "velodyne/000004.bin", b"\0" * 40, r"velodyne/000004\.bin: size 40 bytes is not a multiple of 16"),
     "image_corrupt": ("000005", "image_2/000005.png", None, r"image_2/000005\.png: corrupt PNG"),
-    "image_missing": ("000006", "image_2/000006.png", "", r"image_2/000006\.png: image file not found"),
+    "image_missing": ("000006", "image_2/000006.png", "", r"image_missing\.txt: 1 of 2 ids have no image_2 file "
+                                                          r"\(.*image_2; first: 000006\)"),
 }
+#: Found before any work, from the folder listings (a DataFormatError naming the split file).
+UP_FRONT = {"image_missing"}
+#: With --on-error skip the job goes on and the frame's own error is recorded.
+SKIP_MSG = {"000006": r"image_2/000006\.png: image file not found"}
 
 
 @pytest.fixture
@@ -178,7 +183,7 @@ def test_bad_input_fails_naming_the_file(bad_tree, tmp_path, case, capsys):
     fid, _, _, msg = BAD_CASES[case]
     split = tmp_path / f"{case}.txt"
     split.write_text(f"000000\n{fid}\n")
-    with pytest.raises(JobError, match=msg):
+    with pytest.raises(DataFormatError if case in UP_FRONT else JobError, match=msg):
         preprocess_kitti(bad_tree, tmp_path / "o", split=str(split), progress=False)
     rc = cli_main(["preprocess", "kitti", "--root-path", str(bad_tree), "--out-dir", str(tmp_path / "o2"),
                    "--split", str(split), "--no-progress"])
@@ -194,6 +199,7 @@ def test_bad_input_skip_records_and_goes_on(bad_tree, tmp_path):
     assert s["skipped"] == 6 and s["frames"] == 2
     assert [x["frame_id"] for x in m.skipped] == [f"{i:06d}" for i in range(1, 7)]
     for x, (fid, rel, _, msg) in zip(m.skipped, sorted(BAD_CASES.values())):
+        msg = SKIP_MSG.get(fid, msg)
         assert x["frame_id"] == fid and __import__("re").search(msg, x["reason"]) and x["file"].endswith(rel)
         assert x["shard"].startswith("kitti-all-")
     assert [x["line"] for x in m.skipped][:2] == [1, 2]

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from monojsg.geometry import DataFormatError
-    from monojsg.preprocessing.job import JobError
+    from monojsg.preprocessing.engine import JobError
     from monojsg.preprocessing.kitti import format_summary, preprocess_kitti
 
     if args.workers < 1 or args.frames_per_shard < 1:

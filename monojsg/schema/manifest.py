@@ -17,6 +17,9 @@ class ShardEntry:
     num_rows: int
     sha256: str
     num_row_groups: int = 0
+    #: digests of what the shard was made from (config, code, schema version, inputs); see
+    #: ``monojsg.preprocessing.engine.fingerprint``. Empty in manifests of older runs.
+    fingerprint: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

@@ -22,8 +22,10 @@ rows: image + calibration, no objects, no NOC, ``lidar_xyz`` null.
 
 from __future__ import annotations
 
+import os
 import re
 import struct
+import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -32,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from monojsg import __version__
+from monojsg import __version__, storage
 from monojsg.geometry import (
     DataFormatError,
     KittiObjects,
@@ -43,7 +45,7 @@ from monojsg.geometry import (
 )
 from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields
 
-from ..job import ON_ERROR_CHOICES, JobError, plan_shards, run_sharded_job, summarize_shards
+from ..engine import ON_ERROR_CHOICES, JobError, job_summary, plan_frame_shards, run_job, summarize_shards
 from ..noc import DEFAULT_MARGIN, GROUND_CLEARANCE, NEAR_PLANE, build_noc_targets
 
 #: Default frames per shard (≈ 1.1 MB per KITTI frame with lidar → ≈ 140 MB shards).
@@ -111,9 +113,16 @@ def resolve_split(root_path: str | Path, split: str | None) -> KittiSplit:
             return KittiSplit(split, folder, tuple(ids), f"{sets / 'train.txt'} + {sets / 'val.txt'}", True)
         raise DataFormatError(f, f"split file for '{split}' not found; pass --split PATH, or omit --split "
                                  "to convert every frame of training/")
+    named = sets / f"{split}.txt"
+    if "/" not in split and "\\" not in split and not split.endswith(".txt") and named.is_file():
+        test = split.lower().startswith("test")  # any ImageSets/NAME.txt; test* ids come from testing/
+        folder = root / ("testing" if test else "training")
+        return KittiSplit(split, folder, tuple(read_split_file(named)), str(named), not test)
     p = Path(split)
     if not p.is_file():
-        raise DataFormatError(p, f"--split must be one of {', '.join(NAMED_SPLITS)} or an existing file")
+        have = sorted(q.stem for q in sets.glob("*.txt")) if sets.is_dir() else []
+        raise DataFormatError(p, f"--split must be one of {', '.join(NAMED_SPLITS)}, the NAME of an "
+                                 f"ImageSets/NAME.txt ({', '.join(have) or f'none in {sets}'}) or an existing file")
     test = p.name.lower().startswith("test")
     folder = root / ("testing" if test else "training")
     return KittiSplit(p.stem, folder, tuple(read_split_file(p)), str(p.resolve()), not test)
@@ -265,9 +274,45 @@ def lidar_to_camera_fast(scan: np.ndarray, lidar_to_cam: np.ndarray) -> np.ndarr
 
 # --- the job -----------------------------------------------------------------------------------
 
+#: The files of a labelled frame (folder → extension; the image's extension comes from its listing).
+FRAME_PARTS = {"image_2": None, "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
+
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-]+", "_", name) or "split"
+
+
+def split_inputs(sp: KittiSplit) -> tuple[dict[str, list[str]], list[str]]:
+    """Each frame's input file URIs, and one message per part with missing files — each folder listed once.
+
+    Returns ``(inputs, problems)``: ``inputs[frame_id]`` are the URIs of its image, calibration and
+    (labelled splits) label and velodyne files that exist; ``problems`` reads like
+    ``"3704 of 3712 ids have no image_2 file (…/training/image_2; first: 000000, …)"``.
+    """
+    folder = os.fspath(sp.folder)
+    parts = list(FRAME_PARTS) if sp.labelled else ["image_2", "calib"]
+    found: dict[str, dict[str, str]] = {}
+    for part in parts:
+        d = storage.join(folder, part)
+        by_id: dict[str, str] = {}
+        for uri in storage.list_files(d):
+            stem, ext = os.path.splitext(uri.rsplit("/", 1)[-1])
+            if part == "image_2":
+                if ext.lower() in IMAGE_EXTENSIONS and (stem not in by_id or IMAGE_EXTENSIONS.index(ext.lower())
+                                                         < IMAGE_EXTENSIONS.index(os.path.splitext(by_id[stem])[1].lower())):
+                    by_id[stem] = uri
+            elif ext == FRAME_PARTS[part]:
+                by_id[stem] = uri
+        found[part] = by_id
+    problems = []
+    n = len(sp.frame_ids)
+    for part in parts:
+        miss = [f for f in sp.frame_ids if f not in found[part]]
+        if miss:
+            first = ", ".join(miss[:5]) + (", …" if len(miss) > 5 else "")
+            problems.append(f"{len(miss)} of {n} ids have no {part} file ({storage.join(folder, part)}; first: {first})")
+    inputs = {f: [found[p][f] for p in parts if f in found[p]] for f in sp.frame_ids}
+    return inputs, problems
 
 
 def preprocess_kitti(
@@ -283,34 +328,56 @@ def preprocess_kitti(
     *,
     ground_clearance: float = GROUND_CLEARANCE,
     store_lidar: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
+    max_retries: int = 1,
+    log=None,
 ) -> dict[str, Any]:
     """Convert a KITTI tree into shards + ``manifest.json``; returns the summary (also in the manifest).
 
     Args:
         root_path: folder holding ``training/`` / ``testing/`` (or their ``object/`` parent).
-        out_dir: output folder.
-        split: ``None`` (all of ``training/``), ``train``/``val``/``trainval``/``test`` or a file.
-        workers: processes; the output does not depend on it.
-        resume: keep finished shards whose manifest entry matches (ids, config, checksum).
+        out_dir: output folder or URI.
+        split: ``None`` (all of ``training/``), ``train``/``val``/``trainval``/``test``, the NAME of
+            any ``ImageSets/NAME.txt``, or a file.
+        workers: 1 converts in this process; more: worker processes (``local``) or the CPUs of a
+            local Ray instance; the output does not depend on it.
+        resume: reuse finished shards whose fingerprint matches (config, code, inputs); logs what
+            is reused and why the rest is redone.
         frames_per_shard: frames per Parquet file.
         box_margin: total enlargement of each box dimension for the NOC in-box test (m).
-        on_error: ``"fail"`` (raise :class:`~monojsg.preprocessing.job.JobError`) or ``"skip"``.
+        on_error: ``"fail"`` (raise :class:`~monojsg.preprocessing.engine.JobError`) or ``"skip"``.
+            Files missing for ids of the split are found before any work: ``"fail"`` raises a
+            :class:`DataFormatError` naming the split file, ``"skip"`` logs it and skips those frames.
         progress: tqdm bar.
         ground_clearance: see :data:`monojsg.preprocessing.noc.GROUND_CLEARANCE`.
         store_lidar: fill ``lidar_xyz`` (every z-buffered in-image point).
+        backend: ``"local"`` or ``"ray"`` (``ray_address``: a running cluster).
+        max_retries: retries of a shard whose worker died.
+        log: where messages go (default: stderr).
     Returns:
         ``dict`` with ``frames``, ``objects`` (per class), ``noc_per_object`` (p5/median/p95),
-        ``objects_without_noc``, ``noc_samples``, ``skipped``, ``frames_processed``,
-        ``frames_reused``, ``shards``, ``wall_s``, ``frames_per_s``, ``out_dir``.
+        ``objects_without_noc``, ``noc_samples``, ``skipped``, ``frames_processed`` (converted in this
+        run), ``frames_reused``, ``shards``, ``wall_s``, ``frames_per_s`` (converted frames only),
+        ``time_s`` (where the wall time went), ``out_dir``.
     Raises:
-        DataFormatError: bad root or split file. JobError: a bad frame with ``on_error="fail"``.
+        DataFormatError: bad root or split file, or (``on_error="fail"``) files missing for ids of the
+        split. JobError: a bad frame with ``on_error="fail"``, a dead worker after its retries.
     """
     if on_error not in ON_ERROR_CHOICES:
         raise ValueError(f"on_error must be one of {ON_ERROR_CHOICES}, got {on_error!r}")
     if box_margin < 0:
         raise ValueError(f"box_margin must be >= 0, got {box_margin}")
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     sp = resolve_split(root_path, split)
+    inputs, problems = split_inputs(sp)
+    if problems:
+        if on_error == "fail":  # checked before any work; the split file (or folder) is named
+            raise DataFormatError(sp.source, "; ".join(problems) + " (nothing converted; --on-error skip "
+                                             "converts the others)")
+        for msg in problems:
+            log(f"warning: {sp.source}: {msg}; those frames are skipped")
     config = {
         "dataset": "kitti",
         "split": sp.name,
@@ -325,30 +392,29 @@ def preprocess_kitti(
         "store_lidar": bool(store_lidar),
         "schema_version": SCHEMA_VERSION,
     }
-    plans = plan_shards(sp.frame_ids, frames_per_shard, f"kitti-{_safe(sp.name)}")
+    prefix = f"kitti-{_safe(sp.name)}"
     proc = KittiFrameProcessor(sp, box_margin, ground_clearance, store_lidar)
-    res = run_sharded_job(out_dir, plans, proc, dataset="kitti", split=sp.name, config=config, workers=workers,
-                          resume=resume, on_error=on_error, progress=progress, desc=f"kitti {sp.name}",
-                          code_version=__version__)
+    tasks = plan_frame_shards(sp.frame_ids, frames_per_shard, prefix, proc, inputs.__getitem__)
+    res = run_job(out_dir, tasks, dataset="kitti", split=sp.name, config=config, prefix=f"{prefix}-",
+                  workers=workers, backend=backend, ray_address=ray_address, max_retries=max_retries,
+                  resume=resume, on_error=on_error, progress=progress, desc=f"kitti {sp.name}",
+                  code_version=__version__, log=log)
+    ts = time.perf_counter()
     summary = summarize_shards(out_dir, res.manifest)
+    summary.update(job_summary(res))
+    summary["time_s"]["summary_s"] = round(time.perf_counter() - ts, 3)
     wall = time.perf_counter() - t0
     summary.update(
         split=sp.name,
         skipped=len(res.skipped),
         skipped_frames=[{k: s[k] for k in ("frame_id", "reason")} for s in res.skipped],
-        frames_processed=res.frames_processed,
-        frames_reused=res.frames_reused,
+        frames_processed=res.frames_converted,
         shards=len(res.manifest.shards),
-        shards_written=res.shards_written,
-        shards_reused=res.shards_reused,
-        workers=int(workers),
         wall_s=round(wall, 3),
-        frames_per_s=round(res.frames_processed / res.wall_s, 2) if res.wall_s > 0 and res.frames_processed else None,
-        cpu_s={"parent": round(res.parent_cpu_s, 3), "workers": round(res.worker_cpu_s, 3)},
-        out_dir=str(Path(out_dir)),
+        frames_per_s=round(res.frames_converted / wall, 2) if wall > 0 and res.frames_converted else None,
+        out_dir=os.fspath(out_dir),
     )
-    res.manifest.summary = summary
-    res.manifest.write(out_dir)
+    res.finish(summary)
     return summary
 
 
@@ -366,10 +432,13 @@ def format_summary(s: dict[str, Any]) -> str:
         f"p95 {f(noc['p95'])}; objects without NOC: {s['objects_without_noc']}; total {s['noc_samples']}",
         f"  skipped: {s['skipped']}" + "".join(f"\n    {x['reason']}" for x in s["skipped_frames"][:20])
         + (f"\n    ... and {s['skipped'] - 20} more (see manifest.json)" if s["skipped"] > 20 else ""),
-        f"  converted {s['frames_processed']} frames, reused {s['frames_reused']} "
-        f"({s['shards_reused']} shards) in {s['wall_s']:.1f} s"
-        + (f", {s['frames_per_s']:.1f} frames/s with {s['workers']} worker(s)" if s["frames_per_s"] else ""),
+        f"  converted {s['frames_processed']} frames ({s['frames_skipped_now']} skipped), reused "
+        f"{s['frames_reused']} ({s['shards_reused']} shards) in {s['wall_s']:.1f} s"
+        + (f", {s['frames_per_s']:.1f} frames/s (converted frames) with {s['workers']} worker(s), {s['executor']}"
+           if s["frames_per_s"] else ""),
     ]
+    if s.get("retries"):
+        lines.append(f"  dead workers retried: {len(s['retries'])}")
     return "\n".join(lines)
 
 

@@ -13,7 +13,7 @@ See ``docs/waymo.md``.
 """
 
 from .frame import CameraCalibration, CameraFrame, WaymoLabels, convert_frame, frame_objects, waymo_difficulty
-from .job import SegmentTask, WaymoJobError, convert_segment, preprocess_waymo
+from .job import SegmentSource, WaymoJobError, plan_segments, preprocess_waymo
 from .synthetic import SyntheticConfig, write_synthetic_segment
 from .v1 import decode_frame, iter_segment_frames
 from .v2 import SegmentReader, WaymoSegmentError
@@ -22,16 +22,16 @@ __all__ = [
     "CameraCalibration",
     "CameraFrame",
     "SegmentReader",
-    "SegmentTask",
+    "SegmentSource",
     "SyntheticConfig",
     "WaymoJobError",
     "WaymoLabels",
     "WaymoSegmentError",
     "convert_frame",
-    "convert_segment",
     "decode_frame",
     "frame_objects",
     "iter_segment_frames",
+    "plan_segments",
     "preprocess_waymo",
     "waymo_difficulty",
     "write_synthetic_segment",

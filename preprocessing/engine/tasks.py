@@ -1,0 +1,218 @@
+"""The unit of work of a preprocessing job: one :class:`ShardTask` turns its frames into one shard.
+
+A task names its output file (relative to the output folder), the input files whose size and
+mtime go into its fingerprint, and a picklable *source*: a callable that yields, in order, a
+:class:`~monojsg.schema.FrameRecord` per converted frame or a :class:`FrameFailure` per bad
+frame (``whole_task=True``: the whole unit is bad, e.g. a Waymo segment with a missing component).
+:func:`run_task` is what a worker runs: it streams the records into a
+:class:`~monojsg.schema.ShardWriter` and returns a :class:`TaskOutcome`. A task whose frames were
+all skipped writes no file (no 0-row shards).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from monojsg import storage
+from monojsg.geometry import DataFormatError
+from monojsg.schema import DEFAULT_ROW_GROUP_FRAMES, FrameRecord, ShardEntry, ShardWriter
+
+ON_ERROR_CHOICES = ("fail", "skip")
+
+
+class JobError(RuntimeError):
+    """The job stopped: bad input with ``on_error='fail'``, a dead worker, or a bug; names the task."""
+
+
+@dataclass
+class FrameFailure:
+    """A frame (``frame_id``) or a whole task (``whole_task``) that bad input kept from converting."""
+
+    frame_id: str | None
+    file: str | None
+    line: int | None
+    reason: str
+    whole_task: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)  # e.g. Waymo's segment and component
+
+    def to_dict(self, shard: str) -> dict[str, Any]:
+        return {"frame_id": self.frame_id, "file": self.file, "line": self.line, "reason": self.reason,
+                **self.extra, "shard": shard}
+
+
+def failure_from(exc: BaseException, frame_id: str | None, whole_task: bool = False, **extra: Any) -> FrameFailure:
+    """:class:`FrameFailure` of a ``DataFormatError`` (file and line) or an ``OSError`` (file)."""
+    if isinstance(exc, DataFormatError):
+        return FrameFailure(frame_id, exc.path, exc.line, str(exc), whole_task, extra)
+    where = getattr(exc, "filename", None)
+    reason = f"{where or frame_id}: {getattr(exc, 'strerror', None) or exc}"
+    return FrameFailure(frame_id, None if where is None else str(where), None, reason, whole_task, extra)
+
+
+Source = Callable[[], Iterable["FrameRecord | FrameFailure"]]
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One planned shard.
+
+    Attributes:
+        file: shard file name relative to the output folder (unique in the job).
+        label: how messages name it (``shard kitti-train-00003.parquet``, ``segment 1005…``).
+        source: picklable ``() -> iterable of FrameRecord | FrameFailure`` (runs in the worker).
+        inputs: URIs of the input files; their size and mtime are part of the fingerprint.
+        frame_ids: the planned frame ids when known up front (KITTI), else empty (Waymo).
+        num_frames: frames expected (progress bar), 0 if unknown.
+    """
+
+    file: str
+    label: str
+    source: Source
+    inputs: tuple[str, ...] = ()
+    frame_ids: tuple[str, ...] = ()
+    num_frames: int = 0
+
+
+@dataclass
+class TaskOutcome:
+    """What :func:`run_task` did (small and picklable: it crosses processes)."""
+
+    file: str
+    entry: ShardEntry | None  # None: no frame converted (no file) or a failure
+    skipped: list[dict[str, Any]]
+    failure: str | None = None  # on_error="fail" and bad input: the reason (the shard was not written)
+    frames: int = 0
+    times: dict[str, float] = field(default_factory=dict)  # convert_s, write_s, close_s, cpu_s
+    pid: int = 0
+    peak_rss_mb: float = 0.0
+
+
+def peak_rss_mb() -> float:
+    """Peak RSS of this process (MB; Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class FrameFunctionSource:
+    """Source of a task whose frames are ids converted one by one by ``fn(frame_id) -> FrameRecord``.
+
+    Bad input (``DataFormatError``, ``OSError``) becomes a :class:`FrameFailure` of that frame; any
+    other exception is a bug and propagates, naming the frame.
+    """
+
+    def __init__(self, fn: Callable[[str], FrameRecord], frame_ids: Sequence[str]) -> None:
+        self.fn = fn
+        self.frame_ids = tuple(frame_ids)
+
+    def __call__(self) -> Iterator[FrameRecord | FrameFailure]:
+        for fid in self.frame_ids:
+            try:
+                rec = self.fn(fid)
+            except (DataFormatError, OSError) as exc:
+                yield failure_from(exc, fid)
+                continue
+            except Exception as exc:
+                raise JobError(f"frame {fid}: internal error {type(exc).__name__}: {exc}\n"
+                               f"{traceback.format_exc()}") from None
+            if rec.frame_id != fid:
+                raise JobError(f"frame {fid}: processor returned frame {rec.frame_id!r}")
+            yield rec
+
+
+@dataclass(frozen=True)
+class TaskRunner:
+    """Picklable ``(task, tick) -> TaskOutcome``: converts one task into its shard under ``out_dir``."""
+
+    out_dir: str
+    row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES
+    on_error: str = "fail"
+
+    def __call__(self, task: ShardTask, tick: Callable[[int], None] | None = None) -> TaskOutcome:
+        return run_task(task, self.out_dir, self.row_group_frames, self.on_error, tick)
+
+
+def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES, on_error: str = "fail",
+             tick: Callable[[int], None] | None = None) -> TaskOutcome:
+    """Convert one task's frames and write its shard ``out_dir/task.file`` (see the module docstring).
+
+    The shard is committed by :class:`~monojsg.schema.ShardWriter` (atomic locally); a task that
+    converts no frame, or stops on bad input with ``on_error="fail"``, leaves no file.
+    """
+    cpu0 = time.process_time()
+    convert_s = write_s = 0.0
+    skipped: list[dict[str, Any]] = []
+    writer = ShardWriter(storage.join(out_dir, task.file), row_group_frames)
+    outcome = TaskOutcome(task.file, None, skipped, pid=os.getpid())
+    items = iter(task.source())
+    try:
+        while True:
+            t0 = time.perf_counter()
+            try:
+                item = next(items)
+            except StopIteration:
+                break
+            t1 = time.perf_counter()
+            convert_s += t1 - t0
+            if isinstance(item, FrameFailure):
+                if tick is not None and item.frame_id is not None:
+                    tick(1)
+                if on_error == "fail":
+                    writer.abort()
+                    outcome.failure = item.reason
+                    return outcome
+                if item.whole_task:  # the unit is bad as a whole: nothing of it is kept
+                    writer.abort()
+                    skipped[:] = [item.to_dict(task.file)]
+                    return outcome
+                skipped.append(item.to_dict(task.file))
+                continue
+            writer.write(item)
+            write_s += time.perf_counter() - t1
+            if tick is not None:
+                tick(1)
+        t2 = time.perf_counter()
+        if writer.num_rows == 0:
+            writer.abort()  # every frame skipped: no 0-row shard
+        else:
+            digest = writer.close()
+            outcome.entry = ShardEntry(file=task.file, frame_ids=list(writer.frame_ids), num_rows=writer.num_rows,
+                                       sha256=digest, num_row_groups=writer.num_row_groups)
+            outcome.frames = writer.num_rows
+        outcome.times = {"convert_s": convert_s, "write_s": write_s, "close_s": time.perf_counter() - t2}
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        outcome.times["cpu_s"] = time.process_time() - cpu0
+        outcome.peak_rss_mb = peak_rss_mb()
+    return outcome
+
+
+def plan_frame_shards(
+    frame_ids: Sequence[str],
+    frames_per_shard: int,
+    prefix: str,
+    fn: Callable[[str], FrameRecord],
+    inputs_of: Callable[[str], Sequence[str]] | None = None,
+) -> list[ShardTask]:
+    """Cut ``frame_ids`` (in their final order) into tasks ``<prefix>-00000.parquet``, … of ``frames_per_shard``.
+
+    Shard ``i`` always holds the ``i``-th block of ids (minus skipped frames), so the output does
+    not depend on the number of workers. ``inputs_of(frame_id)`` lists a frame's input files.
+    """
+    if frames_per_shard < 1:
+        raise ValueError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
+    ids = list(frame_ids)
+    tasks = []
+    for i in range(0, len(ids), frames_per_shard):
+        block = tuple(ids[i : i + frames_per_shard])
+        file = f"{prefix}-{i // frames_per_shard:05d}.parquet"
+        inputs = tuple(u for f in block for u in inputs_of(f)) if inputs_of is not None else ()
+        tasks.append(ShardTask(file, f"shard {file} (frames {block[0]}..{block[-1]})", FrameFunctionSource(fn, block),
+                               inputs, block, len(block)))
+    return tasks
