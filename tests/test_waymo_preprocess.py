@@ -330,17 +330,6 @@ def test_without_optional_components_points_are_projected(tmp_path):
     assert frames[0].visible_ids is None and set(rec.obj_class) >= {"Car", "Pedestrian"}
 
 
-def test_ray_backend(v2_root, tmp_path):
-    ray = pytest.importorskip("ray")
-    root, _ = v2_root
-    ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True)
-    try:
-        s = preprocess_waymo(root, tmp_path / "o", "training", frame_stride=3, backend="ray", progress=False)
-    finally:
-        ray.shutdown()
-    assert s["segments_converted"] == 2 and s["frames"] == 4
-
-
 def test_real_v2_tables_decode(waymo_sample_root):
     from monojsg.preprocessing.waymo.frame import CAMERA_NAMES
     from monojsg.preprocessing.waymo.v2 import enum_values, fixed_values, int_values

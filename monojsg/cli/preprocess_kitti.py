@@ -21,14 +21,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--root-path", required=True,
                    help="folder that holds training/ and testing/ (the object/ nesting is accepted too)")
-    p.add_argument("--out-dir", required=True, help="output folder for the shards and manifest.json")
+    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
     p.add_argument("--split", default=None,
-                   help="train | val | trainval | test (ids from <root>/ImageSets/<split>.txt) or a path to an id "
-                        "file; default: every frame of training/")
-    p.add_argument("--workers", type=int, default=1, help="worker processes; each converts and writes whole shards, so at most one per shard is busy "
-                        "(output does not depend on it)")
+                   help="train | val | trainval | test, or NAME for any <root>/ImageSets/NAME.txt (ids from "
+                        "training/, or testing/ for names starting with 'test'), or a path to an id file; "
+                        "default: every frame of training/")
+    p.add_argument("--workers", type=int, default=1,
+                   help="1: convert in this process; N: N worker processes (or N CPUs of a local Ray instance), each "
+                        "converting and writing whole shards (output does not depend on it)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local processes, or one Ray task per shard (needs 'pip install monojsg[ray]')")
+    p.add_argument("--ray-address", default=None,
+                   help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
+    p.add_argument("--max-retries", type=int, default=1,
+                   help="retries of a shard whose worker died (OOM kill, crash) before the job fails naming it")
     p.add_argument("--resume", action="store_true",
-                   help="keep shards whose manifest entry matches (same ids, config and sha256); redo the rest")
+                   help="reuse shards whose fingerprint matches (config, code, schema version, input files' sizes and "
+                        "mtimes); prints what is reused and why the rest is redone")
     p.add_argument("--frames-per-shard", type=int, default=DEFAULT_FRAMES_PER_SHARD, help="frames per Parquet file")
     p.add_argument("--box-margin", type=float, default=DEFAULT_MARGIN,
                    help="total enlargement of each box dimension for the NOC in-box test, metres "
@@ -51,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.preprocessing.engine import JobError
     from monojsg.preprocessing.kitti import format_summary, preprocess_kitti
 
-    if args.workers < 1 or args.frames_per_shard < 1:
-        print("error: --workers and --frames-per-shard must be >= 1", file=sys.stderr)
+    if args.workers < 1 or args.frames_per_shard < 1 or args.max_retries < 0:
+        print("error: --workers and --frames-per-shard must be >= 1, --max-retries >= 0", file=sys.stderr)
         return 2
     if args.box_margin < 0 or args.ground_clearance < 0:
         print("error: --box-margin and --ground-clearance must be >= 0", file=sys.stderr)
@@ -70,9 +79,16 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             ground_clearance=args.ground_clearance,
             store_lidar=not args.no_lidar_column,
+            backend=args.backend,
+            ray_address=args.ray_address,
+            max_retries=args.max_retries,
         )
     except (DataFormatError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
+              file=sys.stderr)
+        return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

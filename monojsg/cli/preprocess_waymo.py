@@ -24,15 +24,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root-path", required=True,
                    help="v2: folder holding <split>/<component>/<segment>.parquet; v1: folder of *.tfrecord "
                         "segments (or of <split>/*.tfrecord)")
-    p.add_argument("--out-dir", required=True, help="output folder for the shards and manifest.json")
+    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
     p.add_argument("--split", default="training", help="training | validation | testing")
     p.add_argument("--format", dest="fmt", choices=("v2", "v1"), default="v2", help="input format")
     p.add_argument("--frame-stride", type=int, default=1,
                    help="keep every N-th frame of a segment in time order (the paper: 3 for training, 1 for validation)")
     p.add_argument("--camera", default="FRONT", help="camera: FRONT, FRONT_LEFT, FRONT_RIGHT, SIDE_LEFT, SIDE_RIGHT")
-    p.add_argument("--workers", type=int, default=1, help="segments converted in parallel (output does not depend on it)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="1: convert in this process; N: N segments in parallel (processes, or the CPUs of a local Ray "
+                        "instance); output does not depend on it")
+    p.add_argument("--max-retries", type=int, default=1,
+                   help="retries of a segment whose worker died (OOM kill, crash) before the job fails naming it")
     p.add_argument("--resume", action="store_true",
-                   help="keep shards whose manifest entry matches (same config, code version, sha256); redo the rest")
+                   help="reuse shards whose fingerprint matches (config, code, schema version, the segment's files' "
+                        "sizes and mtimes); prints what is reused and why the rest is redone")
     p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
                    help="bad segment: stop with a non-zero exit code naming segment and component, or record it "
                         "as skipped in the manifest and go on")
@@ -45,7 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--segments", default=None, help="comma-separated segment names to convert (default: all)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local processes, or one Ray task per segment (needs 'pip install monojsg[ray]')")
-    p.add_argument("--ray-address", default=None, help="Ray cluster address for --backend ray (default: local Ray)")
+    p.add_argument("--ray-address", default=None,
+                   help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -59,8 +65,8 @@ def format_summary(s: dict) -> str:
         "objects: " + (", ".join(f"{k} {v}" for k, v in s.get("objects", {}).items()) or "none"),
         f"NOC samples: {s.get('noc_samples')}, per object p5/median/p95 {noc.get('p5')}/{noc.get('median')}/"
         f"{noc.get('p95')}, objects without NOC {s.get('objects_without_noc')}",
-        f"wall {s['wall_s']:.1f} s, {s['frames_per_s']} frames/s ({s['frames_per_s_per_worker']} per worker), "
-        f"peak RSS per worker {s['peak_rss_mb_per_worker']} MB",
+        f"wall {s['wall_s']:.1f} s, {s['frames_per_s']} frames/s of converted frames ({s['frames_per_s_per_worker']} "
+        f"per worker, {s['executor']} x{s['workers']}), peak RSS per worker {s['peak_rss_mb_per_worker']} MB",
     ]
     for sk in s.get("skipped", []):
         lines.append(f"skipped: {sk['reason']}")
@@ -72,14 +78,15 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from monojsg.geometry import DataFormatError
-    from monojsg.preprocessing.waymo import WaymoJobError, preprocess_waymo
+    from monojsg.preprocessing.engine import JobError
+    from monojsg.preprocessing.waymo import preprocess_waymo
 
     try:
         returns = tuple(int(r) for r in args.returns.split(","))
     except ValueError:
         print(f"error: --returns must be 1 or 1,2, got {args.returns!r}", file=sys.stderr)
         return 2
-    if args.workers < 1 or args.frame_stride < 1 or not set(returns) <= {1, 2}:
+    if args.workers < 1 or args.frame_stride < 1 or args.max_retries < 0 or not set(returns) <= {1, 2}:
         print("error: --workers and --frame-stride must be >= 1, --returns within 1,2", file=sys.stderr)
         return 2
     try:
@@ -88,11 +95,16 @@ def run(args: argparse.Namespace) -> int:
             frame_stride=args.frame_stride, workers=args.workers, resume=args.resume, on_error=args.on_error,
             margin=args.box_margin, returns=returns, min_lidar_points=args.min_lidar_points,
             keep_lidar=not args.no_lidar_column, backend=args.backend, ray_address=args.ray_address,
+            max_retries=args.max_retries,
             segments=None if args.segments is None else [s for s in args.segments.split(",") if s],
             progress=not args.no_progress,
         )
-    except (DataFormatError, WaymoJobError, ValueError) as exc:
+    except (DataFormatError, JobError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
+              file=sys.stderr)
+        return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

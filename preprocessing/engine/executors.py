@@ -194,7 +194,8 @@ class LocalExecutor:
                 for w in list(pool):
                     if w.task is not None and w.proc.sentinel in ready and not w.proc.is_alive():
                         while w.task is not None and w.conn.poll():  # a result sent just before the end
-                            self._receive(w, tasks, on_outcome, on_tick)
+                            if not self._receive(w, tasks, on_outcome, on_tick):
+                                break
                         if w.task is not None:
                             self._died(w, tasks, attempts, queue, on_tick)
                         pool.remove(w)
@@ -203,11 +204,12 @@ class LocalExecutor:
         finally:
             self._stop(pool)
 
-    def _receive(self, w: _Worker, tasks, on_outcome, on_tick) -> None:
+    def _receive(self, w: _Worker, tasks, on_outcome, on_tick) -> bool:
+        """Handle one message of ``w``; False at the end of its pipe (it died: its sentinel reports it)."""
         try:
             kind, payload = w.conn.recv()
         except (EOFError, OSError):
-            return  # the worker died mid-message: its sentinel reports it
+            return False
         if kind == "tick":
             w.ticks += payload
             on_tick(payload)
@@ -217,6 +219,7 @@ class LocalExecutor:
             on_outcome(task, payload)
         else:
             raise JobError(f"{tasks[w.task].label}: internal error in worker (pid {w.proc.pid}): {payload}")
+        return True
 
     def _died(self, w: _Worker, tasks, attempts, queue, on_tick) -> None:
         i = w.task

@@ -1,0 +1,253 @@
+"""The preprocessing engine (``monojsg.preprocessing.engine``): dead workers, stdin scripts, identical
+output across executors (local 1 / 2 workers, Ray), resume by fingerprint, honest accounting, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from monojsg.preprocessing.engine import JobError, fingerprint, plan_frame_shards, run_job
+from monojsg.preprocessing.kitti import KittiFrameProcessor, preprocess_kitti, resolve_split
+from monojsg.preprocessing.kitti.pipeline import split_inputs
+from monojsg.preprocessing.waymo import SyntheticConfig, preprocess_waymo, write_synthetic_segment
+
+from monojsg.geometry import DataFormatError
+from monojsg.schema import Manifest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_IDS = [f"{i:06d}" for i in range(8)]
+PARTS = {"image_2": ".png", "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
+
+
+def make_tree(dst: Path, src: Path, n: int, copy: bool = False) -> list[str]:
+    """A KITTI tree of ``n`` frames whose files link to (or copy) the real samples, cyclically."""
+    ids = [f"{i:06d}" for i in range(n)]
+    for sub, ext in PARTS.items():
+        d = dst / "training" / sub
+        d.mkdir(parents=True, exist_ok=True)
+        for i, fid in enumerate(ids):
+            s = src / "training" / sub / f"{SAMPLE_IDS[i % 8]}{ext}"
+            (shutil.copyfile(s, d / f"{fid}{ext}") if copy else (d / f"{fid}{ext}").symlink_to(s))
+    return ids
+
+
+def shas(out: Path) -> list[tuple[str, list[str], str]]:
+    return [(s.file, s.frame_ids, s.sha256) for s in Manifest.read(out).shards]
+
+
+class KillOnce:
+    """Frame processor that SIGKILLs its own worker process at ``frame`` — once, or every time
+    (``always``) — as the OOM killer would; otherwise the real KITTI processor."""
+
+    def __init__(self, inner, frame: str, marker: Path, always: bool = False) -> None:
+        self.inner, self.frame, self.marker, self.always = inner, frame, marker, always
+
+    def __call__(self, frame_id: str):
+        if frame_id == self.frame and (self.always or not self.marker.exists()):
+            self.marker.write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
+        return self.inner(frame_id)
+
+
+def _kitti_tasks(root: Path, fn_wrap=None, frames_per_shard: int = 2):
+    sp = resolve_split(root, None)
+    inputs, _ = split_inputs(sp)
+    fn = KittiFrameProcessor(sp)
+    fn = fn if fn_wrap is None else fn_wrap(fn)
+    return plan_frame_shards(sp.frame_ids, frames_per_shard, "kitti-training", fn, inputs.__getitem__)
+
+
+def _run(root: Path, out: Path, fn_wrap=None, **kw):
+    return run_job(out, _kitti_tasks(root, fn_wrap), dataset="kitti", split="training", config={"t": 1},
+                   prefix="kitti-training-", progress=False, log=lambda m: None, **kw)
+
+
+# --- dead workers ----------------------------------------------------------------------------------
+
+
+def test_sigkilled_worker_is_retried_and_output_identical(kitti_sample_root, tmp_path):
+    marker = tmp_path / "killed"
+    res = _run(kitti_sample_root, tmp_path / "o", lambda f: KillOnce(f, "000003", marker), workers=2)
+    assert marker.exists() and len(res.retries) == 1
+    assert "shard kitti-training-00001.parquet" in res.retries[0] and "signal 9 (SIGKILL)" in res.retries[0]
+    assert res.frames_converted == 8 and res.shards_written == 4
+    clean = _run(kitti_sample_root, tmp_path / "clean")
+    assert clean.executor == "in-process" and shas(tmp_path / "o") == shas(tmp_path / "clean")
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == sorted(p.name for p in (tmp_path / "clean").iterdir())
+
+
+def test_sigkilled_worker_retries_exhausted_fails_fast_naming_the_shard(kitti_sample_root, tmp_path):
+    marker = tmp_path / "killed"
+    t0 = time.monotonic()
+    with pytest.raises(JobError, match=r"shard kitti-training-00002\.parquet \(frames 000004\.\.000005\): worker "
+                                       r"killed by signal 9 \(SIGKILL\), possibly out of memory.*gave up after 2 "
+                                       r"attempt\(s\) \(--max-retries 1\)"):
+        _run(kitti_sample_root, tmp_path / "o", lambda f: KillOnce(f, "000005", marker, always=True), workers=2,
+             max_retries=1)
+    assert time.monotonic() - t0 < 30
+    m = Manifest.read(tmp_path / "o")  # what finished is committed and on disk; nothing half-written
+    assert all((tmp_path / "o" / s.file).is_file() for s in m.shards)
+    assert "kitti-training-00002.parquet" not in [s.file for s in m.shards]
+    assert not list((tmp_path / "o").glob("*.tmp"))
+
+
+def test_stdin_script_with_one_worker_converts_in_process(kitti_sample_root, tmp_path):
+    root = tmp_path / "k"
+    make_tree(root, kitti_sample_root, 30)
+    script = textwrap.dedent(f"""
+        import json
+        from monojsg.preprocessing.kitti import preprocess_kitti
+        s = preprocess_kitti({str(root)!r}, {str(tmp_path / 'o')!r}, workers=1, frames_per_shard=8, progress=False)
+        print(json.dumps({{"frames": s["frames"], "executor": s["executor"], "processed": s["frames_processed"]}}))
+    """)
+    p = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"frames": 30, "executor": "in-process", "processed": 30}
+    assert "Traceback" not in p.stderr
+
+
+def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_path):
+    root = tmp_path / "k"
+    make_tree(root, kitti_sample_root, 48)
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", str(out),
+           "--frames-per-shard", "2", "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                n = len(json.loads((out / "manifest.json").read_text())["shards"])
+            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+                n = 0
+            if n >= 2:
+                os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
+                break
+            time.sleep(0.01)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    err = err.decode()
+    assert proc.returncode == 130 and "Traceback" not in err and "rerun with --resume" in err, err[-3000:]
+    m = Manifest.read(out)
+    assert 2 <= len(m.shards) < 24 and not list(out.glob("*.tmp"))
+    assert sorted(p.name for p in out.glob("*.parquet")) == sorted(s.file for s in m.shards)
+    s = preprocess_kitti(root, out, frames_per_shard=2, resume=True, progress=False, log=lambda m: None)
+    assert s["frames"] == 48 and s["shards_reused"] == len(m.shards)
+
+
+# --- identical output across executors ---------------------------------------------------------------
+
+
+def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path):
+    ray = pytest.importorskip("ray")
+    wroot = tmp_path / "waymo"
+    for seed, seg in ((0, "1000000000000000001_0000_000_0020_000"), (3, "1000000000000000002_0000_000_0020_000")):
+        write_synthetic_segment(wroot, "training", seg, SyntheticConfig(seed=seed, num_frames=3))
+    kitti, waymo = {}, {}
+    for name, kw in (("w1", {}), ("w2", {"workers": 2})):
+        preprocess_kitti(kitti_sample_root, tmp_path / f"k{name}", frames_per_shard=3, progress=False, **kw)
+        kitti[name] = shas(tmp_path / f"k{name}")
+        preprocess_waymo(wroot, tmp_path / f"w{name}", "training", progress=False, **kw)
+        waymo[name] = shas(tmp_path / f"w{name}")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        s = preprocess_kitti(kitti_sample_root, tmp_path / "kray", frames_per_shard=3, backend="ray", progress=False)
+        kitti["ray"] = shas(tmp_path / "kray")
+        sw = preprocess_waymo(wroot, tmp_path / "wray", "training", backend="ray", progress=False)
+        waymo["ray"] = shas(tmp_path / "wray")
+    finally:
+        ray.shutdown()
+    assert s["executor"] == "ray" and sw["executor"] == "ray"
+    assert kitti["w1"] == kitti["w2"] == kitti["ray"] and len(kitti["w1"]) == 3
+    assert waymo["w1"] == waymo["w2"] == waymo["ray"] and len(waymo["w1"]) == 2
+
+
+# --- resume by fingerprint ------------------------------------------------------------------------------
+
+
+def test_fingerprint_margin_and_one_touched_input(kitti_sample_root, tmp_path):
+    root, out = tmp_path / "k", tmp_path / "o"
+    make_tree(root, kitti_sample_root, 8, copy=True)
+    logs: list[str] = []
+    preprocess_kitti(root, out, frames_per_shard=2, progress=False)
+    before = shas(out)
+    s = preprocess_kitti(root, out, frames_per_shard=2, progress=False, resume=True, log=logs.append)
+    assert s["shards_reused"] == 4 and s["frames_processed"] == 0 and "reusing 4 shard(s) (8 frames)" in logs[0]
+    # one touched input file: its shard only is redone, to the same bytes
+    v = root / "training" / "velodyne" / "000005.bin"
+    os.utime(v, ns=(v.stat().st_atime_ns, v.stat().st_mtime_ns + 10**9))
+    logs.clear()
+    s = preprocess_kitti(root, out, frames_per_shard=2, progress=False, resume=True, log=logs.append)
+    assert s["shards_reused"] == 3 and s["frames_processed"] == 2 and shas(out) == before
+    assert s["resume_redone"] == {"kitti-training-00002.parquet": "input files changed (size or mtime)"}
+    assert any("1 × input files changed" in line for line in logs)
+    # a changed margin: everything is redone, and the report says which key changed
+    logs.clear()
+    s = preprocess_kitti(root, out, frames_per_shard=2, box_margin=0.3, progress=False, resume=True, log=logs.append)
+    assert s["shards_reused"] == 0 and s["frames_processed"] == 8
+    assert any("4 × config changed (box_margin: 0.1 -> 0.3)" in line for line in logs)
+
+
+def test_fingerprint_edited_preprocessing_source_rebuilds_all(kitti_sample_root, tmp_path, monkeypatch):
+    """The real digest of a real source tree: a copy of the packages, one file of which is edited."""
+    copies = []
+    for d in fingerprint.package_dirs():
+        dst = tmp_path / "src" / d.name
+        shutil.copytree(d, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        copies.append(dst)
+    monkeypatch.setattr(fingerprint, "package_dirs", lambda packages=fingerprint.CODE_PACKAGES: copies)
+    out = tmp_path / "o"
+    preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False)
+    s = preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False, resume=True, log=lambda m: None)
+    assert s["shards_reused"] == 3
+    noc = next(c for c in copies if (c / "noc.py").exists()) / "noc.py"
+    noc.write_text(noc.read_text() + "\n# a change to the NOC rules\n")
+    logs: list[str] = []
+    s = preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False, resume=True, log=logs.append)
+    assert s["shards_reused"] == 0 and s["frames_processed"] == 8
+    assert any("3 × code changed" in line for line in logs)
+
+
+# --- accounting ----------------------------------------------------------------------------------------
+
+
+def test_mostly_missing_split_up_front_and_no_empty_shards(kitti_sample_root, tmp_path):
+    root = tmp_path / "k"
+    make_tree(root, kitti_sample_root, 5)
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "mini.txt").write_text("".join(f"{i:06d}\n" for i in range(12)))
+    with pytest.raises(DataFormatError, match=r"mini\.txt: 7 of 12 ids have no image_2 file .*first: 000005, 000006"):
+        preprocess_kitti(root, tmp_path / "fail", split="mini", progress=False)
+    assert not (tmp_path / "fail").exists() or not list((tmp_path / "fail").iterdir())
+    logs: list[str] = []
+    s = preprocess_kitti(root, tmp_path / "o", split="mini", frames_per_shard=4, on_error="skip", progress=False,
+                         log=logs.append)
+    assert any("7 of 12 ids have no image_2 file" in line for line in logs)
+    m = Manifest.read(tmp_path / "o")
+    assert s["split"] == "mini" and s["frames"] == s["frames_processed"] == 5 and s["frames_skipped_now"] == 7
+    assert [e.file for e in m.shards] == ["kitti-mini-00000.parquet", "kitti-mini-00001.parquet"]
+    assert all(e.num_rows > 0 for e in m.shards) and not (tmp_path / "o" / "kitti-mini-00002.parquet").exists()
+    assert s["shards_empty"] == 1 and s["frames_per_s"] == pytest.approx(5 / s["wall_s"], rel=0.05)
+    s2 = preprocess_kitti(root, tmp_path / "o", split="mini", frames_per_shard=4, on_error="skip", progress=False,
+                          resume=True, log=lambda m: None)
+    assert s2["shards_reused"] == 3 and s2["frames_processed"] == 0 and s2["frames_per_s"] is None
+
+
+def test_stale_files_of_the_job_are_deleted_others_kept(kitti_sample_root, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    for name in ("kitti-training-00099.parquet", "kitti-training-00000.parquet.tmp", "other.parquet", "notes.txt"):
+        (out / name).write_bytes(b"x")
+    preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [f"kitti-training-0000{i}.parquet" for i in range(3)] + ["manifest.json", "other.parquet", "notes.txt"])
