@@ -7,10 +7,11 @@ import argparse
 HELP = "benchmark 'preprocess kitti' on repeated real frames: frames/s per worker and peak RSS"
 DESCRIPTION = (
     "Repeats the frames of <root>/training (symbolic links; full velodyne scans) to --frames frames, runs the real "
-    "job in a fresh process per worker count and reports the job's frames/s (start-up excluded), frames/s per "
-    "worker and the peak RSS (largest of the job process and its workers). With --rss-check-frames the job also "
-    "runs on fewer frames, so that RSS can be compared across sizes (it should be flat). Timings on a shared "
-    "machine are pessimistic."
+    "job in a fresh process per backend and worker count and reports the job's frames/s (interpreter start-up "
+    "excluded), frames/s per worker, the peak RSS (largest of the job process and its workers) and where the "
+    "job's wall time went. With --rss-check-frames the job also runs on fewer frames, so that RSS can be compared "
+    "across sizes (it should be flat). --out-dir sends the shards to a URI (an S3 bucket); --baseline-python runs "
+    "another checkout's code beside ours. Timings on a shared machine are pessimistic: compare rows of one run."
 )
 
 
@@ -22,6 +23,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rss-check-frames", type=int, default=128,
                    help="also run this many frames (first worker count) to compare peak RSS; 0 to skip")
     p.add_argument("--work-dir", default=None, help="where the temporary tree and shards go (default: system temp)")
+    p.add_argument("--backend", nargs="+", choices=("local", "ray"), default=["local"],
+                   help="executors to run (ray: a local Ray instance with --workers CPUs)")
+    p.add_argument("--out-dir", default=None,
+                   help="folder or URI (s3://bucket/prefix) that receives the shards instead of the work dir "
+                        "(removed after each run)")
+    p.add_argument("--baseline-python", default=None,
+                   help="another checkout's interpreter (e.g. ../main/.venv/bin/python): runs the same local jobs "
+                        "right before ours, for an old-vs-new comparison under the same load")
+    p.add_argument("--repeat", type=int, default=1, help="runs per configuration (alternating with the baseline)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
 
 
@@ -35,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
         print("error: --frames and --workers must be >= 1", file=sys.stderr)
         return 2
     rows = bench_preprocess(args.root_path, args.frames, tuple(args.workers), args.frames_per_shard,
-                            args.rss_check_frames or None, args.work_dir)
+                            args.rss_check_frames or None, args.work_dir, backends=tuple(args.backend),
+                            out_dir=args.out_dir, baseline_python=args.baseline_python, repeat=args.repeat)
     print(format_rows(rows))
     if args.json:
         with open(args.json, "w") as f:

@@ -4,20 +4,28 @@ The source frames (``<root>/training``, e.g. the 8 real samples) are repeated by
 into a temporary KITTI tree of ``--frames`` frames (full velodyne scans, real images and labels),
 and the real job is run in a fresh process per configuration, so that its peak RSS
 (``ru_maxrss`` of the job process and its reaped workers, from ``wait4``) is measured alone.
-Throughput is the job's own frames / wall time (process start-up and imports excluded); running
-the same worker count at two sizes shows whether memory grows with the number of frames.
+Throughput is the job's converted frames / its wall time (interpreter start-up and imports
+excluded, executor start-up included); running the same worker count at two sizes shows whether
+memory grows with the number of frames. Backends ``local`` and ``ray`` run the same job; the
+shards can go to any output URI (an S3 bucket); another checkout's interpreter can run the same
+jobs beside ours (old vs new code under the same load). The job's own breakdown (``time_s``:
+planning, executor start-up, time to the first frame, converting, encoding + writing, closing =
+flush + fsync + sha256 + rename, manifest commits, the summary's read-back) is printed below.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from monojsg import storage
 
 from .pipeline import IMAGE_EXTENSIONS, resolve_root
 
@@ -41,13 +49,16 @@ def build_repeated_tree(src_root: str | Path, dst: str | Path, frames: int) -> l
     return ids
 
 
-def run_job_measured(root: Path, out: Path, workers: int, frames_per_shard: int, extra: list[str] | None = None) -> dict:
-    """Run ``monojsg preprocess kitti`` in a fresh process; its summary plus ``peak_rss_mb`` and ``process_s``."""
-    cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", str(out),
-           "--workers", str(workers), "--frames-per-shard", str(frames_per_shard), "--no-progress", "--json",
+def run_job_measured(root: Path, out: str, workers: int, frames_per_shard: int, extra: list[str] | None = None,
+                     python: str | None = None) -> dict:
+    """Run ``monojsg preprocess kitti`` in a fresh process (``python``: another checkout's interpreter);
+    its summary plus ``peak_rss_mb`` and ``process_s``."""
+    cmd = [python or sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir",
+           str(out), "--workers", str(workers), "--frames-per-shard", str(frames_per_shard), "--no-progress", "--json",
            *(extra or [])]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # cwd: the root, so that `-m monojsg` is the interpreter's installed package, not the current checkout
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     # wait4 gives this child's rusage: ru_maxrss (KiB on Linux) = max over it and its reaped workers
     stdout_chunks = []
     while True:
@@ -68,6 +79,18 @@ def run_job_measured(root: Path, out: Path, workers: int, frames_per_shard: int,
     return summary
 
 
+def _shard_mb(out: str) -> float:
+    return sum((storage.stat(u) or storage.FileStat(0, 0)).size for u in storage.list_files(out, suffix=".parquet")) / 2**20
+
+
+def _remove(out: str) -> None:
+    if storage.is_local(out):
+        shutil.rmtree(storage.local_path(out), ignore_errors=True)
+        return
+    for u in storage.list_files(out, recursive=True):
+        storage.delete(u)
+
+
 def bench_preprocess(
     root_path: str | Path,
     frames: int = 512,
@@ -75,11 +98,22 @@ def bench_preprocess(
     frames_per_shard: int = 128,
     rss_check_frames: int | None = None,
     work_dir: str | Path | None = None,
+    backends: tuple[str, ...] = ("local",),
+    out_dir: str | None = None,
+    baseline_python: str | None = None,
+    repeat: int = 1,
 ) -> list[dict[str, Any]]:
-    """Time the job on ``frames`` repeated frames for each worker count (and at a smaller size for RSS).
+    """Time the job on ``frames`` repeated frames for each backend and worker count (and at a smaller size for RSS).
 
-    Returns one row per run: ``frames``, ``workers``, ``frames_per_s``, ``frames_per_s_per_worker``,
-    ``peak_rss_mb``, ``process_s``, ``shard_mb``.
+    ``out_dir`` (a folder or URI, e.g. ``s3://bucket/bench``) receives the shards instead of the
+    temporary folder. ``baseline_python`` (another checkout's ``.venv/bin/python``) runs the same
+    local jobs right before each of ours, so old and new code are compared under the same load;
+    ``repeat`` alternates them that many times.
+
+    Returns one row per run: ``code`` (``this`` / ``baseline``), ``backend``, ``frames``, ``workers``,
+    ``frames_per_s`` (converted frames over the job's wall time), ``frames_per_s_per_worker``,
+    ``frames_per_worker_cpu_s``, ``parent_cpu_ms_per_frame``, ``peak_rss_mb``, ``process_s``,
+    ``shard_mb``, ``time_s`` (the job's own breakdown, this code only).
     """
     rows = []
     with tempfile.TemporaryDirectory(dir=work_dir, prefix="monojsg-bench-") as tmp:
@@ -88,13 +122,25 @@ def bench_preprocess(
         for n in sizes:
             root = tmp / f"src{n}"
             build_repeated_tree(root_path, root, n)
-            for w in workers if n == frames else workers[:1]:
-                out = tmp / f"out{n}_{w}"
-                s = run_job_measured(root, out, w, frames_per_shard)
+            runs = []
+            for backend in backends:
+                for w in workers if n == frames else workers[:1]:
+                    for _ in range(max(1, repeat)):
+                        if baseline_python and backend == "local":
+                            runs.append(("baseline", backend, w))
+                        runs.append(("this", backend, w))
+            for code, backend, w in runs:
+                name = f"out{n}_{code}_{backend}_{w}"
+                out = storage.join(out_dir, name) if out_dir else str(tmp / name)
+                extra = [] if backend == "local" else ["--backend", backend]
+                s = run_job_measured(root, out, w, frames_per_shard, extra,
+                                     python=baseline_python if code == "baseline" else None)
                 fps = s["frames_per_s"] or 0.0
                 n_done = max(1, s["frames_processed"])
                 worker_cpu = s["cpu_s"]["workers"] or s["cpu_s"]["parent"]
                 rows.append({
+                    "code": code,
+                    "backend": backend,
                     "frames": n,
                     "workers": w,
                     "frames_per_s": round(fps, 1),
@@ -105,22 +151,34 @@ def bench_preprocess(
                     "parent_cpu_ms_per_frame": round(1000 * s["cpu_s"]["parent"] / n_done, 1),
                     "peak_rss_mb": s["peak_rss_mb"],
                     "process_s": s["process_s"],
-                    "shard_mb": round(sum(p.stat().st_size for p in out.glob("*.parquet")) / 2**20, 1),
+                    "shard_mb": round(_shard_mb(out), 1),
                     "noc_samples": s["noc_samples"],
+                    "time_s": s.get("time_s", {}),
                 })
-                import shutil
-
-                shutil.rmtree(out, ignore_errors=True)
+                _remove(out)
     return rows
 
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
-    head = (f"{'frames':>7} {'workers':>7} {'frames/s':>9} {'per worker':>10} {'per worker-CPU-s':>16} "
-            f"{'parent CPU ms/frame':>19} {'peak RSS MB':>11} {'process s':>9} {'shards MB':>9}")
+    head = (f"{'code':>8} {'backend':>7} {'frames':>7} {'workers':>7} {'frames/s':>9} {'per worker':>10} "
+            f"{'per worker-CPU-s':>16} {'parent CPU ms/frame':>19} {'peak RSS MB':>11} {'process s':>9} {'shards MB':>9}")
     lines = [head]
     for r in rows:
         cpu = "-" if r["frames_per_worker_cpu_s"] is None else f"{r['frames_per_worker_cpu_s']:.1f}"
-        lines.append(f"{r['frames']:>7} {r['workers']:>7} {r['frames_per_s']:>9.1f} {r['frames_per_s_per_worker']:>10.1f} "
-                     f"{cpu:>16} {r['parent_cpu_ms_per_frame']:>19.1f} {r['peak_rss_mb']:>11.1f} {r['process_s']:>9.1f} "
+        lines.append(f"{r.get('code', 'this'):>8} {r.get('backend', 'local'):>7} {r['frames']:>7} {r['workers']:>7} "
+                     f"{r['frames_per_s']:>9.1f} {r['frames_per_s_per_worker']:>10.1f} {cpu:>16} "
+                     f"{r['parent_cpu_ms_per_frame']:>19.1f} {r['peak_rss_mb']:>11.1f} {r['process_s']:>9.1f} "
                      f"{r['shard_mb']:>9.1f}")
+    timed = [r for r in rows if r.get("time_s")]
+    if timed:
+        keys = ("plan_s", "startup_s", "first_frame_s", "convert_s", "write_s", "close_s", "commit_s", "summary_s")
+        lines.append("")
+        lines.append("where the wall time went (s; convert/write/close summed over workers; first_frame from the start "
+                     "of the run):")
+        lines.append(f"{'backend':>7} {'frames':>7} {'workers':>7} " + " ".join(f"{k[:-2]:>11}" for k in keys)
+                     + f" {'commits':>7}")
+        for r in timed:
+            t = r["time_s"]
+            lines.append(f"{r['backend']:>7} {r['frames']:>7} {r['workers']:>7} "
+                         + " ".join(f"{t.get(k, 0.0):>11.2f}" for k in keys) + f" {t.get('commits', 0):>7}")
     return "\n".join(lines)
