@@ -285,9 +285,13 @@ class RayExecutor:
         except ImportError:
             raise JobError("--backend ray needs Ray: pip install 'monojsg[ray]'") from None
         if not ray.is_initialized():
+            from monojsg import storage
+
             kw: dict[str, Any] = {"log_to_driver": False, "include_dashboard": False}
             if self.address is None and self.num_cpus:
                 kw["num_cpus"] = self.num_cpus
+            if os.environ.get(storage.OPTIONS_ENV):  # --storage-options reach the cluster's workers
+                kw["runtime_env"] = {"env_vars": {storage.OPTIONS_ENV: os.environ[storage.OPTIONS_ENV]}}
             try:
                 ray.init(address=self.address, **kw)
             except (ConnectionError, RuntimeError, ValueError) as exc:

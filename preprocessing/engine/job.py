@@ -17,8 +17,8 @@ Guarantees:
 - **Resume by fingerprint** (:mod:`.fingerprint`): with ``resume=True`` a shard is reused only
   when its fingerprint (config, code, schema version, its inputs' sizes and mtimes) equals the
   recorded one, its planned frames are the recorded frames plus the skipped ones, and its file is
-  the one written (sha256 re-checked for a local folder; on an object store a listed key is never
-  rewritten by a later run, see :mod:`.commit`). What is reused and why the rest is redone is
+  the one written (its size always, its sha256 too for a local folder — on an object store that
+  would download every shard, and a listed key is never rewritten by a later run, see :mod:`.commit`). What is reused and why the rest is redone is
   logged and returned.
 - **Errors.** ``on_error="fail"``: the first bad frame stops the job with a :class:`JobError`
   naming the file (and line); ``"skip"``: the frame is recorded under ``skipped`` (frame id, file,
@@ -121,9 +121,12 @@ def _why_redo(task: ShardTask, want: dict[str, Any], old: Manifest | None, out_d
             return "its planned frames changed", None, []
     if entry is not None:
         uri = storage.join(out_dir, task.file)
-        if storage.stat(uri) is None:
+        st = storage.stat(uri)
+        if st is None:
             return "its shard file is missing", None, []
-        if storage.is_local(uri) and sha256_file(storage.local_path(uri)) != entry.sha256:
+        if entry.num_bytes is not None and st.size != entry.num_bytes:
+            return f"its shard file changed since it was written ({st.size} bytes, {entry.num_bytes} listed)", None, []
+        if storage.is_local(uri) and sha256_file(uri) != entry.sha256:
             return "its shard file changed since it was written (sha256)", None, []
     return None, entry, skipped
 

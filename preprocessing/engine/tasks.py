@@ -181,7 +181,8 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
         else:
             digest = writer.close()
             outcome.entry = ShardEntry(file=task.file, frame_ids=list(writer.frame_ids), num_rows=writer.num_rows,
-                                       sha256=digest, num_row_groups=writer.num_row_groups)
+                                       sha256=digest, num_row_groups=writer.num_row_groups,
+                                       num_bytes=writer.num_bytes)
             outcome.frames = writer.num_rows
         outcome.times = {"convert_s": convert_s, "write_s": write_s, "close_s": time.perf_counter() - t2}
     except BaseException:
