@@ -251,3 +251,21 @@ def test_stale_files_of_the_job_are_deleted_others_kept(kitti_sample_root, tmp_p
     preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False)
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [f"kitti-training-0000{i}.parquet" for i in range(3)] + ["manifest.json", "other.parquet", "notes.txt"])
+
+
+def test_in_process_conversion_runs_with_one_blas_thread():
+    """Worker processes get OPENBLAS_NUM_THREADS=1 from their environment; in-process conversion sets it
+    through the loaded OpenBLAS (numpy was imported before the job could set the environment)."""
+    import ctypes
+
+    import numpy  # noqa: F401 - loads OpenBLAS
+    from monojsg.preprocessing.engine.executors import _BLAS_SETTERS, blas_threads
+
+    libs = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower() and ".so" in line}
+    getters = [getattr(ctypes.CDLL(p), g) for p in libs for _s, g in _BLAS_SETTERS if hasattr(ctypes.CDLL(p), g)]
+    if not getters:
+        pytest.skip("numpy is not linked to OpenBLAS here")
+    before = [g() for g in getters]
+    with blas_threads(1):
+        assert [g() for g in getters] == [1] * len(getters)
+    assert [g() for g in getters] == before

@@ -24,6 +24,7 @@ process as each task ends (it may raise :class:`~.tasks.JobError` to stop the jo
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -31,7 +32,7 @@ import sys
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any
@@ -67,11 +68,53 @@ def describe_exit(exitcode: int | None) -> str:
             name = "unknown signal"
         hint = ", possibly out of memory" if sig == signal.SIGKILL else ""
         return f"worker killed by signal {sig} ({name}){hint}"
-    return f"worker exited with code {exitcode}"
+    return (f"worker exited with code {exitcode} (its error is printed above; a script that starts workers "
+            "must guard its top level with `if __name__ == '__main__':`)")
+
+
+#: OpenBLAS entry points that set / get its thread count (numpy's bundled scipy-openblas, a system OpenBLAS).
+_BLAS_SETTERS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                 ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
+                 ("openblas_set_num_threads", "openblas_get_num_threads"))
+
+
+@contextlib.contextmanager
+def blas_threads(n: int = 1) -> Iterator[None]:
+    """Run the block with ``n`` OpenBLAS threads (what :data:`WORKER_ENV` gives worker processes).
+
+    For in-process conversion, where numpy was loaded before the job could set the environment:
+    the loaded OpenBLAS libraries are found in ``/proc/self/maps`` and set through their C API,
+    then restored. A no-op where there is none (or no ``/proc``).
+    """
+    import ctypes
+
+    restore = []
+    try:
+        with open("/proc/self/maps") as f:
+            libs = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        libs = []
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for set_name, get_name in _BLAS_SETTERS:
+            if hasattr(lib, set_name) and hasattr(lib, get_name):
+                setter, getter = getattr(lib, set_name), getattr(lib, get_name)
+                setter.argtypes = [ctypes.c_int]
+                restore.append((setter, int(getter())))
+                setter(n)
+                break
+    try:
+        yield
+    finally:
+        for setter, old in restore:
+            setter(old)
 
 
 class InProcessExecutor:
-    """Runs every task in this process, in plan order."""
+    """Runs every task in this process, in plan order (one BLAS thread, as a worker process)."""
 
     name = "in-process"
 
@@ -80,15 +123,17 @@ class InProcessExecutor:
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
             on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
-        for task in tasks:
-            try:
-                outcome = runner(task, on_tick)
-            except JobError:
-                raise
-            except Exception as exc:
-                raise JobError(f"{task.label}: internal error {type(exc).__name__}: {exc}\n{traceback.format_exc()}") from None
-            on_outcome(task, outcome)
-            poll()
+        with blas_threads(1):
+            for task in tasks:
+                try:
+                    outcome = runner(task, on_tick)
+                except JobError:
+                    raise
+                except Exception as exc:
+                    raise JobError(f"{task.label}: internal error {type(exc).__name__}: {exc}\n"
+                                   f"{traceback.format_exc()}") from None
+                on_outcome(task, outcome)
+                poll()
 
 
 # --- local processes ------------------------------------------------------------------------------

@@ -181,8 +181,10 @@ def run_job(
     Returns:
         :class:`JobResult`; ``times`` holds ``plan_s`` (fingerprints, resume checks, clean-up),
         ``startup_s`` (executor start), ``first_frame_s`` (from the start of the run to the first
-        converted frame), ``run_s``, the workers' summed ``convert_s`` / ``write_s`` / ``close_s``
-        and the parent's ``commit_s`` (manifest rewrites, ``commits`` of them).
+        converted frame), ``run_s``, the workers' summed ``convert_s`` (the source: reading and
+        converting frames) / ``write_s`` (validating, encoding, compressing and writing row groups) /
+        ``close_s`` (the last row group, fsync, rename) and the parent's ``commit_s`` (manifest
+        rewrites, ``commits`` of them).
     Raises:
         JobError: bad input with ``on_error="fail"`` (``file:line: reason``), a dead worker after
         its retries, or a bug; shards finished before stay committed.

@@ -173,8 +173,8 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
     if timed:
         keys = ("plan_s", "startup_s", "first_frame_s", "convert_s", "write_s", "close_s", "commit_s", "summary_s")
         lines.append("")
-        lines.append("where the wall time went (s; convert/write/close summed over workers; first_frame from the start "
-                     "of the run):")
+        lines.append("where the wall time went (s; convert/write/close summed over workers; first_frame from the "
+                     "start of the run):")
         lines.append(f"{'backend':>7} {'frames':>7} {'workers':>7} " + " ".join(f"{k[:-2]:>11}" for k in keys)
                      + f" {'commits':>7}")
         for r in timed:
