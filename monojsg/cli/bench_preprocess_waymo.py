@@ -9,7 +9,8 @@ DESCRIPTION = (
     "Writes a synthetic Waymo v2 segment with the real sensor set (TOP 64x2650 + 4 short-range 200x600 lidars, "
     "two returns, per-pixel TOP poses, 1920x1280 FRONT JPEG; 199 frames by default) in the exact v2 schema, "
     "converts it in a fresh worker process, and checks that every NOC sample reprojects within 0.01 px. Reports "
-    "frames/s and peak RSS per worker (target <= 4 GB). Generating the segment takes longer than converting it."
+    "frames/s and peak RSS per worker (target <= 4 GB) and the bytes read per converted frame (the bucket read "
+    "volume of the cost model in docs/waymo.md). Generating the segment takes longer than converting it."
 )
 
 

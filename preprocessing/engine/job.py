@@ -73,6 +73,7 @@ class JobResult:
     worker_cpu_s: float = 0.0
     times: dict[str, float] = field(default_factory=dict)  # breakdown (see run_job)
     per_worker: dict[int, dict[str, float]] = field(default_factory=dict)  # pid -> frames, busy_s, peak_rss_mb
+    read_bytes: int | None = None  # what the tasks read (None where the platform does not count it)
     _committer: ManifestCommitter | None = None
 
     @property
@@ -265,6 +266,8 @@ def run_job(
         res.tasks_skipped += sum(1 for s in o.skipped if s.get("frame_id") is None)
         for k, v in o.times.items():
             sums[k] += v
+        if o.read_bytes is not None:
+            res.read_bytes = (res.read_bytes or 0) + o.read_bytes
         w = res.per_worker.setdefault(o.pid, {"frames": 0, "busy_s": 0.0, "peak_rss_mb": 0.0})
         w["frames"] += o.frames
         w["busy_s"] += sum(o.times.get(k, 0.0) for k in ("convert_s", "write_s", "close_s"))
@@ -366,6 +369,8 @@ def job_summary(res: JobResult) -> dict[str, Any]:
         "frames_per_s": None if fps is None else round(fps, 2),
         "frames_per_s_per_worker": None if fpw is None else round(fpw, 3),
         "peak_rss_mb_per_worker": None if rss is None else round(rss, 1),
+        "read_mb_per_frame": (round(res.read_bytes / 2**20 / res.frames_converted, 3)
+                              if res.read_bytes is not None and res.frames_converted else None),
         "cpu_s": {"parent": round(res.parent_cpu_s, 3), "workers": round(res.worker_cpu_s, 3)},
         "time_s": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in res.times.items()},
     }

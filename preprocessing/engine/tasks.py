@@ -91,6 +91,19 @@ class TaskOutcome:
     times: dict[str, float] = field(default_factory=dict)  # convert_s, write_s, close_s, cpu_s
     pid: int = 0
     peak_rss_mb: float = 0.0
+    read_bytes: int | None = None  # what the task read (its inputs; from an object store: the bytes fetched)
+
+
+def read_bytes_so_far() -> int | None:
+    """Bytes this process has asked of read calls (``rchar`` of ``/proc/self/io``; None where absent)."""
+    try:
+        with open("/proc/self/io") as f:
+            for line in f:
+                if line.startswith("rchar:"):
+                    return int(line.split(":")[1])
+    except OSError:
+        pass
+    return None
 
 
 def peak_rss_mb() -> float:
@@ -144,6 +157,7 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
     converts no frame, or stops on bad input with ``on_error="fail"``, leaves no file.
     """
     cpu0 = time.process_time()
+    rchar0 = read_bytes_so_far()
     convert_s = write_s = 0.0
     skipped: list[dict[str, Any]] = []
     writer = ShardWriter(storage.join(out_dir, task.file), row_group_frames)
@@ -191,6 +205,8 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
     finally:
         outcome.times["cpu_s"] = time.process_time() - cpu0
         outcome.peak_rss_mb = peak_rss_mb()
+        rchar1 = read_bytes_so_far()
+        outcome.read_bytes = None if rchar0 is None or rchar1 is None else rchar1 - rchar0
     return outcome
 
 

@@ -5,7 +5,9 @@ per-pixel TOP poses, 1920×1280 FRONT JPEGs, 199 frames by default) with
 :func:`~.synthetic.write_synthetic_segment`, converts it with :func:`~.job.preprocess_waymo` in a
 fresh worker process (so the peak RSS is the worker's own), and checks every NOC sample of the
 shards: ``R_y(ry)·diag(l/2, h/2, w/2)·noc + centre`` projected with ``P2`` must land within
-0.01 px of ``noc_uv``. Reports frames/s, peak RSS per worker (target ≤ 4 GB) and the check.
+0.01 px of ``noc_uv``. Reports frames/s and peak RSS per worker (target ≤ 4 GB), the bytes the
+worker read per converted frame (``rchar`` of ``/proc/self/io``: what an object store would serve)
+and the check — the inputs of the cluster cost model in ``docs/waymo.md``.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ BENCH_SEGMENT = "9000000000000000000_0000_000_0020_000"
 def _convert(root: str, out: str, split: str, stride: int) -> dict[str, Any]:
     from .job import preprocess_waymo
 
-    return preprocess_waymo(root, out, split, frame_stride=stride, workers=1, progress=False)
+    return preprocess_waymo(root, out, split, frame_stride=stride, workers=1, progress=False, log=lambda m: None)
 
 
 def reprojection_check(out_dir: str | Path) -> dict[str, Any]:
@@ -79,7 +81,13 @@ def run_benchmark(frames: int = 199, frame_stride: int = 1, work_dir: str | Path
         "input_mb": round(input_bytes / 2**20, 1),
         "generate_s": round(gen_s, 1),
         "convert_wall_s": summary["wall_s"],
+        "frame_stride": frame_stride,
         "frames_per_s_per_worker": summary["frames_per_s_per_worker"],
+        # what a worker reads of the segment's files per converted frame (the bucket read volume when
+        # the files are in an object store; the reader projects columns and streams the range images)
+        "read_mb_per_frame": summary.get("read_mb_per_frame"),
+        "input_mb_per_frame": round(input_bytes / 2**20 / max(1, summary["frames"]), 2),
+        "time_s": summary.get("time_s", {}),
         "peak_rss_mb_per_worker": summary["peak_rss_mb_per_worker"],
         "rss_target_mb": RSS_TARGET_MB,
         "rss_ok": summary["peak_rss_mb_per_worker"] is not None and summary["peak_rss_mb_per_worker"] <= RSS_TARGET_MB,
@@ -97,10 +105,12 @@ def format_result(r: dict[str, Any]) -> str:
     return "\n".join([
         f"synthetic v2 segment: {r['frames_in_segment']} frames, lidars {r['lidars']}, image {r['image_size']}, "
         f"{r['input_mb']} MB on disk (generated in {r['generate_s']} s)",
-        f"converted {r['frames_converted']} frames in {r['convert_wall_s']} s: "
+        f"converted {r['frames_converted']} frames (--frame-stride {r['frame_stride']}) in {r['convert_wall_s']} s: "
         f"{r['frames_per_s_per_worker']} frames/s per worker",
         f"peak RSS per worker: {r['peak_rss_mb_per_worker']} MB (target <= {r['rss_target_mb']:.0f} MB: "
         f"{'ok' if r['rss_ok'] else 'OVER'})",
+        f"read per converted frame: {r['read_mb_per_frame']} MB (segment files: {r['input_mb_per_frame']} MB per "
+        "converted frame)",
         f"NOC reprojection over {c['noc_samples']} samples: max {c['max_reprojection_px']:.2e} px, depth "
         f"{c['max_depth_error_m']:.2e} m ({'ok' if c['ok'] else 'FAILED'}, tolerance {REPROJECTION_TOL_PX} px)",
         f"objects: {r['objects']}",
