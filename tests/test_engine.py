@@ -57,6 +57,19 @@ class KillOnce:
         return self.inner(frame_id)
 
 
+class SlowOrBad:
+    """The real processor, slowed down, except that ``bad`` is bad input (a DataFormatError naming a file)."""
+
+    def __init__(self, inner, bad: str, delay_s: float) -> None:
+        self.inner, self.bad, self.delay_s = inner, bad, delay_s
+
+    def __call__(self, frame_id: str):
+        if frame_id == self.bad:
+            raise DataFormatError(f"calib/{frame_id}.txt", "broken on purpose")
+        time.sleep(self.delay_s)
+        return self.inner(frame_id)
+
+
 def _kitti_tasks(root: Path, fn_wrap=None, frames_per_shard: int = 2):
     sp = resolve_split(root, None)
     inputs, _ = split_inputs(sp)
@@ -65,9 +78,9 @@ def _kitti_tasks(root: Path, fn_wrap=None, frames_per_shard: int = 2):
     return plan_frame_shards(sp.frame_ids, frames_per_shard, "kitti-training", fn, inputs.__getitem__)
 
 
-def _run(root: Path, out: Path, fn_wrap=None, **kw):
-    return run_job(out, _kitti_tasks(root, fn_wrap), dataset="kitti", split="training", config={"t": 1},
-                   prefix="kitti-training-", progress=False, log=lambda m: None, **kw)
+def _run(root: Path, out: Path, fn_wrap=None, frames_per_shard: int = 2, **kw):
+    return run_job(out, _kitti_tasks(root, fn_wrap, frames_per_shard), dataset="kitti", split="training",
+                   config={"t": 1}, prefix="kitti-training-", progress=False, log=lambda m: None, **kw)
 
 
 # --- dead workers ----------------------------------------------------------------------------------
@@ -165,6 +178,17 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
         kitti["ray"] = shas(tmp_path / "kray")
         sw = preprocess_waymo(wroot, tmp_path / "wray", "training", backend="ray", progress=False)
         waymo["ray"] = shas(tmp_path / "wray")
+        # --on-error fail on Ray: the bad frame stops the job and the pending tasks are cancelled
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        t0 = time.monotonic()
+        with pytest.raises(JobError, match=r"calib/000000\.txt: broken on purpose"):
+            _run(kitti_sample_root, tmp_path / "rayfail", lambda f: SlowOrBad(f, "000000", 1.0), frames_per_shard=1,
+                 backend="ray")
+        assert time.monotonic() - t0 < 5  # not the 7 s the other tasks would take on 2 CPUs
+        time.sleep(1.5)  # a task that was not cancelled would have written its shard by now
+        listed = [e.file for e in Manifest.read(tmp_path / "rayfail").shards]
+        on_disk = sorted(p.name for p in (tmp_path / "rayfail").glob("*.parquet*"))
+        assert len(listed) <= 2 and on_disk == sorted(listed)
     finally:
         ray.shutdown()
     assert s["executor"] == "ray" and sw["executor"] == "ray"

@@ -10,8 +10,9 @@ DESCRIPTION = (
     "kept), the visible mask of each object (filled projection of its 3D box minus nearer objects, as COCO "
     "RLE) and its NOC samples (z-buffered lidar points inside the box enlarged by --box-margin, ground band "
     "excluded). Output: <out-dir>/kitti-<split>-NNNNN.parquet and manifest.json (schema version, config, "
-    "checksums, skipped frames). The output is the same whatever --workers; --resume keeps finished shards "
-    "whose manifest entry still matches. Schema: docs/schema.md; geometry: docs/geometry.md."
+    "checksums, fingerprints, skipped frames). The output is the same whatever --workers and --backend; a dead "
+    "worker's shard is retried; --resume reuses the shards whose fingerprint (config, code, input files) still "
+    "matches. Jobs: docs/preprocessing.md; schema: docs/schema.md; geometry: docs/geometry.md."
 )
 
 

@@ -13,8 +13,9 @@ DESCRIPTION = (
     "the camera as KITTI boxes (Car / Pedestrian / Cyclist, the Waymo type in obj_source_type, Waymo LEVEL_1/2 "
     "in obj_difficulty), and NOC samples and visible masks by the same code as KITTI. v2 input: "
     "<root>/<split>/<component>/<segment>.parquet, read one segment at a time with column projection; v1 input: "
-    "<root>[/<split>]/*.tfrecord. --resume keeps finished segments; --on-error skip records a bad segment in "
-    "the manifest. Details: docs/waymo.md."
+    "<root>[/<split>]/*.tfrecord. --resume reuses segments whose fingerprint (config, code, the segment's files) "
+    "still matches; a dead worker's segment is retried; --on-error skip records a bad segment in the manifest. "
+    "Details: docs/waymo.md, docs/preprocessing.md."
 )
 
 

@@ -8,13 +8,16 @@ Throughput is the job's converted frames / its wall time (interpreter start-up a
 excluded, executor start-up included); running the same worker count at two sizes shows whether
 memory grows with the number of frames. Backends ``local`` and ``ray`` run the same job; the
 shards can go to any output URI (an S3 bucket); another checkout's interpreter can run the same
-jobs beside ours (old vs new code under the same load). The job's own breakdown (``time_s``:
+jobs beside ours (old vs new code under the same load). For ``ray`` the benchmark starts a local
+Ray instance of ``workers`` CPUs first and the job connects to it (``--ray-address``), as a job
+submitted to a running cluster does; the connection is the job's ``startup_s``. The job's own breakdown (``time_s``:
 planning, executor start-up, time to the first frame, converting, encoding + writing, closing =
 flush + fsync + sha256 + rename, manifest commits, the summary's read-back) is printed below.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -22,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +83,18 @@ def run_job_measured(root: Path, out: str, workers: int, frames_per_shard: int, 
     return summary
 
 
+@contextlib.contextmanager
+def _ray_cluster(num_cpus: int) -> Iterator[str]:
+    """A local Ray instance of ``num_cpus`` CPUs for the duration of the block; yields its address."""
+    import ray
+
+    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
 def _shard_mb(out: str) -> float:
     return sum((storage.stat(u) or storage.FileStat(0, 0)).size for u in storage.list_files(out, suffix=".parquet")) / 2**20
 
@@ -132,9 +148,13 @@ def bench_preprocess(
             for code, backend, w in runs:
                 name = f"out{n}_{code}_{backend}_{w}"
                 out = storage.join(out_dir, name) if out_dir else str(tmp / name)
-                extra = [] if backend == "local" else ["--backend", backend]
-                s = run_job_measured(root, out, w, frames_per_shard, extra,
-                                     python=baseline_python if code == "baseline" else None)
+                if backend == "ray":  # a running cluster of w CPUs, as in real use; the job connects to it
+                    with _ray_cluster(w) as address:
+                        s = run_job_measured(root, out, w, frames_per_shard,
+                                             ["--backend", "ray", "--ray-address", address])
+                else:
+                    s = run_job_measured(root, out, w, frames_per_shard, [],
+                                         python=baseline_python if code == "baseline" else None)
                 fps = s["frames_per_s"] or 0.0
                 n_done = max(1, s["frames_processed"])
                 worker_cpu = s["cpu_s"]["workers"] or s["cpu_s"]["parent"]
@@ -153,6 +173,7 @@ def bench_preprocess(
                     "process_s": s["process_s"],
                     "shard_mb": round(_shard_mb(out), 1),
                     "noc_samples": s["noc_samples"],
+                    "startup_s": s.get("time_s", {}).get("startup_s"),
                     "time_s": s.get("time_s", {}),
                 })
                 _remove(out)
