@@ -10,7 +10,7 @@ DESCRIPTION = (
     "job in a fresh process per backend and worker count and reports the job's frames/s (interpreter start-up "
     "excluded), frames/s per worker, the peak RSS (largest of the job process and its workers) and where the "
     "job's wall time went. With --rss-check-frames the job also runs on fewer frames, so that RSS can be compared "
-    "across sizes (it should be flat). --out-dir sends the shards to a URI (an S3 bucket); --baseline-python runs "
+    "across sizes (it should be flat). --out-dir / --local-s3 also send the shards to a URI / a local S3 server (compared with disk in the same run); --baseline-python runs "
     "another checkout's code beside ours. Timings on a shared machine are pessimistic: compare rows of one run."
 )
 
@@ -26,8 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", nargs="+", choices=("local", "ray"), default=["local"],
                    help="executors to run (ray: a local Ray instance with --workers CPUs)")
     p.add_argument("--out-dir", default=None,
-                   help="folder or URI (s3://bucket/prefix) that receives the shards instead of the work dir "
+                   help="also write the shards to this folder or URI (s3://bucket/prefix), beside the work dir on disk "
                         "(removed after each run)")
+    p.add_argument("--local-s3", action="store_true",
+                   help="also write the shards to a bucket on a local S3-compatible server (moto on 127.0.0.1)")
     p.add_argument("--baseline-python", default=None,
                    help="another checkout's interpreter (e.g. ../main/.venv/bin/python): runs the same local jobs "
                         "right before ours, for an old-vs-new comparison under the same load")
@@ -46,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     rows = bench_preprocess(args.root_path, args.frames, tuple(args.workers), args.frames_per_shard,
                             args.rss_check_frames or None, args.work_dir, backends=tuple(args.backend),
-                            out_dir=args.out_dir, baseline_python=args.baseline_python, repeat=args.repeat)
+                            out_dir=args.out_dir, baseline_python=args.baseline_python, repeat=args.repeat,
+                            local_s3=args.local_s3)
     print(format_rows(rows))
     if args.json:
         with open(args.json, "w") as f:

@@ -303,8 +303,8 @@ class LocalExecutor:
 
 
 def _ray_task(runner: TaskRunner, task: ShardTask) -> TaskOutcome:
-    os.environ.update({k: os.environ.get(k) or v for k, v in WORKER_ENV.items()})
-    return runner(task, None)
+    with blas_threads(1):  # a Ray worker has imported numpy already: set the loaded OpenBLAS
+        return runner(task, None)
 
 
 class RayExecutor:

@@ -118,36 +118,51 @@ def bench_preprocess(
     out_dir: str | None = None,
     baseline_python: str | None = None,
     repeat: int = 1,
+    local_s3: bool = False,
 ) -> list[dict[str, Any]]:
-    """Time the job on ``frames`` repeated frames for each backend and worker count (and at a smaller size for RSS).
+    """Time the job on ``frames`` repeated frames for each store, backend and worker count (and at a smaller size for RSS).
 
-    ``out_dir`` (a folder or URI, e.g. ``s3://bucket/bench``) receives the shards instead of the
-    temporary folder. ``baseline_python`` (another checkout's ``.venv/bin/python``) runs the same
-    local jobs right before each of ours, so old and new code are compared under the same load;
-    ``repeat`` alternates them that many times.
+    Stores: the temporary folder on disk always; ``out_dir`` (a folder or URI, e.g.
+    ``s3://bucket/bench``) and, with ``local_s3``, a bucket on a local S3-compatible server
+    (:class:`monojsg.testing.LocalS3Server`, moto on 127.0.0.1) beside it, so disk and object store
+    are compared in one run. ``baseline_python`` (another checkout's ``.venv/bin/python``) runs the
+    same local jobs on disk right before each of ours, so old and new code are compared under the
+    same load; ``repeat`` alternates them that many times.
 
-    Returns one row per run: ``code`` (``this`` / ``baseline``), ``backend``, ``frames``, ``workers``,
-    ``frames_per_s`` (converted frames over the job's wall time), ``frames_per_s_per_worker``,
-    ``frames_per_worker_cpu_s``, ``parent_cpu_ms_per_frame``, ``peak_rss_mb``, ``process_s``,
-    ``shard_mb``, ``time_s`` (the job's own breakdown, this code only).
+    Returns one row per run: ``code`` (``this`` / ``baseline``), ``store``, ``backend``, ``frames``,
+    ``workers``, ``frames_per_s`` (converted frames over the job's wall time),
+    ``frames_per_s_per_worker``, ``frames_per_worker_cpu_s``, ``parent_cpu_ms_per_frame``,
+    ``peak_rss_mb``, ``process_s``, ``shard_mb``, ``startup_s``, ``time_s`` (the job's own breakdown,
+    this code only).
     """
     rows = []
-    with tempfile.TemporaryDirectory(dir=work_dir, prefix="monojsg-bench-") as tmp:
-        tmp = Path(tmp)
+    with contextlib.ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(dir=work_dir, prefix="monojsg-bench-")))
+        stores: list[tuple[str, str]] = [("disk", str(tmp))]
+        if out_dir:
+            stores.append(("uri", out_dir))
+        if local_s3:
+            from monojsg.testing import LocalS3Server
+
+            server = stack.enter_context(LocalS3Server())
+            for k, v in server.env().items():  # the job processes inherit the endpoint and credentials
+                stack.callback(_restore_env, k, os.environ.get(k))
+                os.environ[k] = v
+            stores.append(("s3", storage.join(server.create_bucket("monojsg-bench"), "shards")))
         sizes = [frames] if not rss_check_frames else [rss_check_frames, frames]
         for n in sizes:
             root = tmp / f"src{n}"
             build_repeated_tree(root_path, root, n)
             runs = []
-            for backend in backends:
-                for w in workers if n == frames else workers[:1]:
+            for w in workers if n == frames else workers[:1]:
+                for backend in backends:
                     for _ in range(max(1, repeat)):
-                        if baseline_python and backend == "local":
-                            runs.append(("baseline", backend, w))
-                        runs.append(("this", backend, w))
-            for code, backend, w in runs:
-                name = f"out{n}_{code}_{backend}_{w}"
-                out = storage.join(out_dir, name) if out_dir else str(tmp / name)
+                        for store, base in stores:
+                            if baseline_python and backend == "local" and store == "disk":
+                                runs.append(("baseline", store, base, backend, w))
+                            runs.append(("this", store, base, backend, w))
+            for code, store, base, backend, w in runs:
+                out = storage.join(base, f"out{n}_{code}_{backend}_{w}")
                 if backend == "ray":  # a running cluster of w CPUs, as in real use; the job connects to it
                     with _ray_cluster(w) as address:
                         s = run_job_measured(root, out, w, frames_per_shard,
@@ -160,6 +175,7 @@ def bench_preprocess(
                 worker_cpu = s["cpu_s"]["workers"] or s["cpu_s"]["parent"]
                 rows.append({
                     "code": code,
+                    "store": store,
                     "backend": backend,
                     "frames": n,
                     "workers": w,
@@ -180,13 +196,20 @@ def bench_preprocess(
     return rows
 
 
+def _restore_env(key: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(key, None)
+    else:
+        os.environ[key] = value
+
+
 def format_rows(rows: list[dict[str, Any]]) -> str:
-    head = (f"{'code':>8} {'backend':>7} {'frames':>7} {'workers':>7} {'frames/s':>9} {'per worker':>10} "
+    head = (f"{'code':>8} {'store':>5} {'backend':>7} {'frames':>7} {'workers':>7} {'frames/s':>9} {'per worker':>10} "
             f"{'per worker-CPU-s':>16} {'parent CPU ms/frame':>19} {'peak RSS MB':>11} {'process s':>9} {'shards MB':>9}")
     lines = [head]
     for r in rows:
         cpu = "-" if r["frames_per_worker_cpu_s"] is None else f"{r['frames_per_worker_cpu_s']:.1f}"
-        lines.append(f"{r.get('code', 'this'):>8} {r.get('backend', 'local'):>7} {r['frames']:>7} {r['workers']:>7} "
+        lines.append(f"{r.get('code', 'this'):>8} {r.get('store', 'disk'):>5} {r.get('backend', 'local'):>7} {r['frames']:>7} {r['workers']:>7} "
                      f"{r['frames_per_s']:>9.1f} {r['frames_per_s_per_worker']:>10.1f} {cpu:>16} "
                      f"{r['parent_cpu_ms_per_frame']:>19.1f} {r['peak_rss_mb']:>11.1f} {r['process_s']:>9.1f} "
                      f"{r['shard_mb']:>9.1f}")
@@ -196,10 +219,10 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
         lines.append("")
         lines.append("where the wall time went (s; convert/write/close summed over workers; first_frame from the "
                      "start of the run):")
-        lines.append(f"{'backend':>7} {'frames':>7} {'workers':>7} " + " ".join(f"{k[:-2]:>11}" for k in keys)
+        lines.append(f"{'store':>5} {'backend':>7} {'frames':>7} {'workers':>7} " + " ".join(f"{k[:-2]:>11}" for k in keys)
                      + f" {'commits':>7}")
         for r in timed:
             t = r["time_s"]
-            lines.append(f"{r['backend']:>7} {r['frames']:>7} {r['workers']:>7} "
+            lines.append(f"{r.get('store', 'disk'):>5} {r['backend']:>7} {r['frames']:>7} {r['workers']:>7} "
                          + " ".join(f"{t.get(k, 0.0):>11.2f}" for k in keys) + f" {t.get('commits', 0):>7}")
     return "\n".join(lines)
