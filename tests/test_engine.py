@@ -203,10 +203,13 @@ def test_fingerprint_margin_and_one_touched_input(kitti_sample_root, tmp_path):
     root, out = tmp_path / "k", tmp_path / "o"
     make_tree(root, kitti_sample_root, 8, copy=True)
     logs: list[str] = []
-    preprocess_kitti(root, out, frames_per_shard=2, progress=False)
+    first = preprocess_kitti(root, out, frames_per_shard=2, progress=False)
     before = shas(out)
     s = preprocess_kitti(root, out, frames_per_shard=2, progress=False, resume=True, log=logs.append)
     assert s["shards_reused"] == 4 and s["frames_processed"] == 0 and "reusing 4 shard(s) (8 frames)" in logs[0]
+    # the statistics the workers reported equal those read back from the reused shards
+    keys = ("frames", "objects", "noc_per_object", "objects_without_noc", "noc_samples")
+    assert {k: first[k] for k in keys} == {k: s[k] for k in keys}
     # one touched input file: its shard only is redone, to the same bytes
     v = root / "training" / "velodyne" / "000005.bin"
     os.utime(v, ns=(v.stat().st_atime_ns, v.stat().st_mtime_ns + 10**9))

@@ -74,6 +74,8 @@ class JobResult:
     times: dict[str, float] = field(default_factory=dict)  # breakdown (see run_job)
     per_worker: dict[int, dict[str, float]] = field(default_factory=dict)  # pid -> frames, busy_s, peak_rss_mb
     read_bytes: int | None = None  # what the tasks read (None where the platform does not count it)
+    #: file -> (object classes, NOC counts) of the shards written in this run (see :func:`summarize_shards`)
+    object_stats: dict[str, tuple[list[str], list[int]]] = field(default_factory=dict)
     _committer: ManifestCommitter | None = None
 
     @property
@@ -257,6 +259,7 @@ def run_job(
         if o.entry is not None:
             o.entry.fingerprint = want[task.file]
             res.shards_written += 1
+            res.object_stats[task.file] = (o.object_classes, o.object_num_noc)
         else:
             res.shards_empty += 1
             for s in o.skipped:  # an empty shard's record is its skipped frames: they carry the fingerprint
@@ -321,17 +324,28 @@ def percentiles(values: Sequence[float] | np.ndarray, qs: Sequence[float] = (5, 
 
 
 def summarize_shards(out_dir: str | os.PathLike[str], manifest: Manifest,
-                     ignore_classes: Sequence[str] = ("DontCare",)) -> dict[str, Any]:
-    """Dataset statistics read back from the shards (columns ``obj_class``, ``obj_num_noc``).
+                     ignore_classes: Sequence[str] = ("DontCare",),
+                     known: dict[str, tuple[list[str], list[int]]] | None = None) -> dict[str, Any]:
+    """Dataset statistics of the shards (columns ``obj_class``, ``obj_num_noc``).
+
+    ``known`` (:attr:`JobResult.object_stats`) gives them for the shards written in this run, as
+    the workers saw them; only the other (reused) shards are read back — on an object store a
+    read-back would cost a request per column chunk.
 
     Returns ``frames``, ``objects`` (per class, ignored classes included), ``noc_per_object``
     (p5 / median / p95 over the non-ignored objects), ``objects_without_noc`` and ``noc_samples``.
     """
     import pyarrow.parquet as pq
 
+    known = known or {}
     classes: list[str] = []
     nocs: list[np.ndarray] = []
     for entry in manifest.shards:
+        if entry.file in known:
+            cls, noc = known[entry.file]
+            classes.extend(cls)
+            nocs.append(np.asarray(noc, dtype=np.int64))
+            continue
         with storage.open_input(storage.join(os.fspath(out_dir), entry.file)) as f:
             t = pq.read_table(f, columns=["obj_class", "obj_num_noc"])
         classes.extend(t.column("obj_class").combine_chunks().values.to_pylist())

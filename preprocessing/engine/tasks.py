@@ -92,6 +92,10 @@ class TaskOutcome:
     pid: int = 0
     peak_rss_mb: float = 0.0
     read_bytes: int | None = None  # what the task read (its inputs; from an object store: the bytes fetched)
+    #: per written object, in shard order: its class and NOC sample count (the job's summary, without reading
+    #: the shard back)
+    object_classes: list[str] = field(default_factory=list)
+    object_num_noc: list[int] = field(default_factory=list)
 
 
 def read_bytes_so_far() -> int | None:
@@ -187,6 +191,8 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
                 continue
             writer.write(item)
             write_s += time.perf_counter() - t1
+            outcome.object_classes.extend(item.obj_class)
+            outcome.object_num_noc.extend(int(n) for n in item.obj_num_noc)
             if tick is not None:
                 tick(1)
         t2 = time.perf_counter()

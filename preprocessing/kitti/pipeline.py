@@ -447,7 +447,7 @@ def preprocess_kitti(
                   resume=resume, on_error=on_error, progress=progress, desc=f"kitti {sp.name}",
                   code_version=__version__, log=log)
     ts = time.perf_counter()
-    summary = summarize_shards(out_dir, res.manifest)
+    summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
     summary.update(job_summary(res))
     summary["time_s"]["summary_s"] = round(time.perf_counter() - ts, 3)
     wall = time.perf_counter() - t0

@@ -214,7 +214,7 @@ def preprocess_waymo(
         raise
     except JobError as exc:  # every message names the segment (bad input, dead worker, bug)
         raise WaymoJobError(str(exc)) from None
-    summary = summarize_shards(out_dir, res.manifest)
+    summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
     summary.update(job_summary(res))
     wall = time.perf_counter() - t0
     seg_skipped = [s for s in res.skipped if s.get("frame_id") is None]
