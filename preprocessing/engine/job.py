@@ -74,6 +74,7 @@ class JobResult:
     times: dict[str, float] = field(default_factory=dict)  # breakdown (see run_job)
     per_worker: dict[int, dict[str, float]] = field(default_factory=dict)  # pid -> frames, busy_s, peak_rss_mb
     read_bytes: int | None = None  # what the tasks read (None where the platform does not count it)
+    counts: dict[str, int] = field(default_factory=dict)  # the sources' counters, summed over the tasks of this run
     #: file -> (object classes, NOC counts) of the shards written in this run (see :func:`summarize_shards`)
     object_stats: dict[str, tuple[list[str], list[int]]] = field(default_factory=dict)
     _committer: ManifestCommitter | None = None
@@ -269,6 +270,8 @@ def run_job(
         res.tasks_skipped += sum(1 for s in o.skipped if s.get("frame_id") is None)
         for k, v in o.times.items():
             sums[k] += v
+        for k, v in o.counts.items():
+            res.counts[k] = res.counts.get(k, 0) + int(v)
         if o.read_bytes is not None:
             res.read_bytes = (res.read_bytes or 0) + o.read_bytes
         w = res.per_worker.setdefault(o.pid, {"frames": 0, "busy_s": 0.0, "peak_rss_mb": 0.0})

@@ -4,6 +4,8 @@ A task names its output file (relative to the output folder), the input files wh
 mtime go into its fingerprint, and a picklable *source*: a callable that yields, in order, a
 :class:`~monojsg.schema.FrameRecord` per converted frame or a :class:`FrameFailure` per bad
 frame (``whole_task=True``: the whole unit is bad, e.g. a Waymo segment with a missing component).
+A source may keep counters in a ``counts`` dict (e.g. frames without lidar); they come back in the
+outcome and are summed over the job.
 :func:`run_task` is what a worker runs: it streams the records into a
 :class:`~monojsg.schema.ShardWriter` and returns a :class:`TaskOutcome`. A task whose frames were
 all skipped writes no file (no 0-row shards).
@@ -96,6 +98,7 @@ class TaskOutcome:
     #: the shard back)
     object_classes: list[str] = field(default_factory=list)
     object_num_noc: list[int] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)  # the source's own counters (its ``counts``), summed by the job
 
 
 def read_bytes_so_far() -> int | None:
@@ -205,6 +208,7 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
                                        num_bytes=writer.num_bytes)
             outcome.frames = writer.num_rows
         outcome.times = {"convert_s": convert_s, "write_s": write_s, "close_s": time.perf_counter() - t2}
+        outcome.counts = dict(getattr(task.source, "counts", None) or {})
     except BaseException:
         writer.abort()
         raise

@@ -22,7 +22,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from monojsg import __version__, storage
@@ -41,7 +41,7 @@ from ..engine import (
     summarize_shards,
 )
 from ..noc import DEFAULT_MARGIN
-from .frame import CAMERA_NAMES, DEFAULT_MIN_LIDAR_POINTS, convert_frame
+from .frame import CAMERA_NAMES, DEFAULT_MIN_LIDAR_POINTS, NoLidarFrames, convert_frame
 from .tfrecord import TFRecordError
 from .v2 import OPTIONAL, REQUIRED, SegmentReader, WaymoSegmentError, list_segments
 
@@ -53,12 +53,14 @@ class WaymoJobError(JobError):
     """The job stopped on bad input; the message names the segment and the component."""
 
 
-@dataclass(frozen=True)
+@dataclass
 class SegmentSource:
     """The per-segment converter (picklable; runs in a worker): yields the segment's converted frames.
 
     Bad input anywhere in the segment yields one whole-task :class:`~monojsg.preprocessing.engine.FrameFailure`
-    naming the segment and the component; nothing of the segment is kept.
+    naming the segment and the component; nothing of the segment is kept. Frames with no lidar point
+    in the camera are warned about once and counted (:attr:`counts` ``frames_without_lidar``,
+    summed into the job summary).
     """
 
     fmt: str
@@ -72,6 +74,7 @@ class SegmentSource:
     margin: float
     min_lidar_points: int
     keep_lidar: bool
+    counts: dict[str, int] = field(default_factory=dict)  # filled while converting (in the worker)
 
     def _frames(self):
         if self.fmt == "v2":
@@ -88,9 +91,14 @@ class SegmentSource:
                             extra={"segment": self.segment, "component": component})
 
     def __call__(self) -> Iterator[FrameRecord | FrameFailure]:
+        no_lidar = NoLidarFrames(self.segment, self.camera_name)
+        self.counts["frames_without_lidar"] = 0
         try:
             for frame in self._frames():
-                yield convert_frame(frame, self.split, self.margin, self.min_lidar_points, self.keep_lidar)
+                rec = convert_frame(frame, self.split, self.margin, self.min_lidar_points, self.keep_lidar)
+                no_lidar.observe(rec, len(frame.points_vehicle))
+                self.counts["frames_without_lidar"] = no_lidar.count
+                yield rec
         except WaymoSegmentError as exc:
             yield self._failure(exc.component, exc.path, str(exc))
         except TFRecordError as exc:
@@ -218,6 +226,7 @@ def preprocess_waymo(
     summary.update(job_summary(res))
     wall = time.perf_counter() - t0
     seg_skipped = [s for s in res.skipped if s.get("frame_id") is None]
+    summary["frames_without_lidar"] = res.counts.get("frames_without_lidar", 0)  # converted in this run
     summary.update({
         "segments": len(planned),
         "segments_converted": res.shards_written,
