@@ -135,13 +135,14 @@ def _why_redo(task: ShardTask, want: dict[str, Any], old: Manifest | None, out_d
     return None, entry, skipped
 
 
-def _resume_report(reused: list[str], reused_frames: int, redone: dict[str, str], labels: dict[str, str]) -> list[str]:
+def _resume_report(reused: list[str], reused_frames: int, redone: dict[str, str]) -> list[str]:
+    """What ``--resume`` prints: the reused shards, then the redone ones grouped by reason."""
     lines = [f"resume: reusing {len(reused)} shard(s) ({reused_frames} frames) whose fingerprint matches"]
     if redone:
         by = Counter(redone.values())
         lines.append(f"resume: redoing {len(redone)} shard(s):")
         for reason, n in by.most_common():
-            names = [labels[f] for f, r in redone.items() if r == reason]
+            names = [f for f, r in redone.items() if r == reason]
             head = ", ".join(names[:3]) + (f", … ({n - 3} more)" if n > 3 else "")
             lines.append(f"  {n} × {reason}: {head}")
     return lines
@@ -225,10 +226,11 @@ def run_job(
         else:
             redone[t.file] = why
     if resume:
-        for line in _resume_report(reused, reused_frames, redone, {t.file: t.file for t in tasks}):
+        for line in _resume_report(reused, reused_frames, redone):
             log(line)
     deleted = committer.begin(old)
-    todo = [t for t in tasks if t.file not in set(reused)]
+    reused_set = set(reused)
+    todo = [t for t in tasks if t.file not in reused_set]
     plan_s = time.perf_counter() - t0
 
     res = JobResult(manifest=committer.manifest, frames_converted=0, frames_skipped=0, frames_reused=reused_frames,
