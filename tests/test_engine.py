@@ -158,6 +158,13 @@ def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_
     assert s["frames"] == 48 and s["shards_reused"] == len(m.shards)
 
 
+def _clean(root: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "clean-in-process"
+    if not out.exists():
+        _run(root, out)
+    return out
+
+
 # --- identical output across executors ---------------------------------------------------------------
 
 
@@ -189,6 +196,14 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
         listed = [e.file for e in Manifest.read(tmp_path / "rayfail").shards]
         on_disk = sorted(p.name for p in (tmp_path / "rayfail").glob("*.parquet*"))
         assert len(listed) <= 2 and on_disk == sorted(listed)
+        # a Ray worker SIGKILLed mid-task: Ray's retry redoes the task; exhausted retries name the task
+        res = _run(kitti_sample_root, tmp_path / "raykill", lambda f: KillOnce(f, "000003", tmp_path / "k1"),
+                   backend="ray")
+        assert (tmp_path / "k1").exists() and res.frames_converted == 8
+        assert shas(tmp_path / "raykill") == shas(_clean(kitti_sample_root, tmp_path))
+        with pytest.raises(JobError, match=r"shard kitti-training-00002\.parquet .*Ray worker died.*--max-retries 0"):
+            _run(kitti_sample_root, tmp_path / "raykill2",
+                 lambda f: KillOnce(f, "000004", tmp_path / "k2", always=True), backend="ray", max_retries=0)
     finally:
         ray.shutdown()
     assert s["executor"] == "ray" and sw["executor"] == "ray"
