@@ -89,7 +89,7 @@ def test_wheel_installs_every_module(tmp_path):
 
     # 3. import every module of the source tree from the installed wheel (outside the source tree)
     modules = source_modules(src)
-    assert {"monojsg.schema.codec", "monojsg.preprocessing.waymo.v2", "monojsg.datasets.stream",
+    assert {"monojsg.schema.codec", "monojsg.preprocessing.waymo.v2", "monojsg.datasets.loader",
             "monojsg.train.trainer", "monojsg.geometry._new_subpackage.probe",
             "monojsg.preprocessing._new_subpackage.inner.probe"} <= set(modules)
     assert set(source_modules()) <= set(modules)
