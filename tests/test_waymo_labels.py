@@ -10,10 +10,11 @@ import warnings
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from monojsg.preprocessing.engine import ShardTask, run_task
 from monojsg.preprocessing.noc import NEAR_PLANE
 from monojsg.preprocessing.waymo import SyntheticConfig, preprocess_waymo, write_synthetic_segment
 from monojsg.preprocessing.waymo.frame import CameraCalibration, WaymoLabels, frame_objects
-from monojsg.preprocessing.waymo.job import SegmentTask, convert_segment
+from monojsg.preprocessing.waymo.job import SegmentSource
 from monojsg.preprocessing.waymo.synthetic import camera_setup
 from monojsg.preprocessing.waymo.v2 import CAM, OBJ, TS, col
 
@@ -256,14 +257,14 @@ def test_old_shard_reads_and_eval_names_the_missing_column(converted, tmp_path, 
 
 def test_v1_frame_without_range_images_warns_once_and_is_counted(waymo_sample_root, tmp_path):
     src = waymo_sample_root / "v1" / "pvps_data_one_frame.tfrecord"
-    task = SegmentTask(fmt="v1", root=str(src.parent), split="training", segment="pvps", source=str(src),
-                       out_file=str(tmp_path / "s.parquet"), camera_name=1, frame_stride=1, returns=(1, 2),
-                       margin=0.1, min_lidar_points=1, keep_lidar=True, row_group_frames=16)
+    seg = SegmentSource(fmt="v1", root=str(src.parent), split="training", segment="pvps", source=str(src),
+                        camera_name=1, frame_stride=1, returns=(1, 2), margin=0.1, min_lidar_points=1,
+                        keep_lidar=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = convert_segment(task)
-    assert res.error is None and res.num_rows == 1
-    assert res.frames_without_lidar == 1
+        res = run_task(ShardTask("s.parquet", "segment pvps", seg, seg.inputs()), str(tmp_path))
+    assert res.failure is None and res.entry is not None and res.entry.num_rows == 1
+    assert res.counts["frames_without_lidar"] == 1
     msgs = [str(w.message) for w in caught if "no lidar point" in str(w.message)]
     assert len(msgs) == 1 and "pvps" in msgs[0]
 

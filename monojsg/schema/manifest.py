@@ -20,6 +20,9 @@ class ShardEntry:
     num_row_groups: int = 0
     #: File size in bytes (None in manifests written before it was recorded); readers check it.
     num_bytes: int | None = None
+    #: digests of what the shard was made from (config, code, schema version, inputs); see
+    #: ``monojsg.preprocessing.engine.fingerprint``. Empty in manifests of older runs.
+    fingerprint: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
