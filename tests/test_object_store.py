@@ -78,3 +78,117 @@ def test_waymo_v2_segment_from_s3_equals_local(s3_env, tmp_path):
     for r, loc in zip(remote, local):
         assert r.image == loc.image
         np.testing.assert_array_equal(r.points_vehicle, loc.points_vehicle)
+
+
+# --- whole jobs: inputs and shards on the server --------------------------------------------------
+
+
+def _shard_bytes(out: str) -> dict[str, bytes]:
+    from monojsg.schema import Manifest
+
+    m = Manifest.read(out)
+    return {e.file: storage.read_bytes(storage.join(out, e.file)) for e in m.shards}
+
+
+def test_preprocess_kitti_s3_to_s3_byte_identical(kitti_on_s3, kitti_sample_root, tmp_path):
+    from monojsg.preprocessing.kitti import preprocess_kitti
+
+    from monojsg.schema import Manifest, ShardReader
+
+    out = storage.join(kitti_on_s3.rsplit("/", 1)[0], "shards", "train")
+    s = preprocess_kitti(kitti_on_s3, out, frames_per_shard=3, workers=2, progress=False)
+    preprocess_kitti(kitti_sample_root, tmp_path / "local", frames_per_shard=3, workers=1, progress=False)
+    remote, local = _shard_bytes(out), _shard_bytes(str(tmp_path / "local"))
+    assert s["frames"] == 8 and remote == local and len(remote) == 3
+    assert [e.sha256 for e in Manifest.read(out).shards] == [e.sha256 for e in Manifest.read(tmp_path / "local").shards]
+    # nothing but the shards and the manifest under the prefix (no temporary objects)
+    names = sorted(f.rsplit("/", 1)[1] for f in storage.list_files(out))
+    assert names == sorted([*remote, "manifest.json"])
+    assert ShardReader(out).frame_ids == ShardReader(tmp_path / "local").frame_ids
+
+
+def test_preprocess_waymo_v2_from_s3_equals_local(s3_env, tmp_path):
+    from monojsg.preprocessing.waymo.job import preprocess_waymo
+    from monojsg.preprocessing.waymo.synthetic import SyntheticConfig, write_synthetic_segment
+
+    _, bucket = s3_env
+    write_synthetic_segment(tmp_path / "v2", "training", "segA", SyntheticConfig(seed=5, num_frames=3))
+    root = storage.join(bucket, "waymo")
+    upload_tree(tmp_path / "v2", root)
+    out = storage.join(bucket, "waymo-shards")
+    preprocess_waymo(root, out, "training", workers=1, progress=False)
+    preprocess_waymo(tmp_path / "v2", tmp_path / "local", "training", workers=1, progress=False)
+    remote, local = _shard_bytes(out), _shard_bytes(str(tmp_path / "local"))
+    assert remote == local and len(remote) == 1
+
+
+def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, tmp_path):
+    """A job writing to S3 is SIGKILLed mid-way; --resume reuses the committed shards and ends equal to a clean run."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from monojsg.preprocessing.kitti import preprocess_kitti
+
+    from monojsg.schema import Manifest
+
+    _, bucket = s3_env
+    root = tmp_path / "k"
+    ids = [f"{i:06d}" for i in range(24)]
+    samples = sorted(p.stem for p in (kitti_sample_root / "training" / "image_2").iterdir())
+    for sub, ext in (("image_2", ".png"), ("calib", ".txt"), ("label_2", ".txt"), ("velodyne", ".bin")):
+        d = root / "training" / sub
+        d.mkdir(parents=True)
+        for i, fid in enumerate(ids):
+            (d / f"{fid}{ext}").symlink_to(kitti_sample_root / "training" / sub / f"{samples[i % len(samples)]}{ext}")
+    out = storage.join(bucket, "killed")
+    cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", out,
+           "--frames-per-shard", "2", "--workers", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    killed_at = None
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                n = len(json.loads(storage.read_text(storage.join(out, "manifest.json")))["shards"])
+            except (storage.StorageError, json.JSONDecodeError, KeyError):
+                n = 0
+            if n >= 2:
+                killed_at = n
+                os.killpg(proc.pid, signal.SIGKILL)
+                break
+            time.sleep(0.02)
+    finally:
+        if proc.poll() is None and killed_at is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert killed_at is not None and proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    assert len(Manifest.read(out).shards) < 12
+    res = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    preprocess_kitti(root, tmp_path / "clean", frames_per_shard=2, progress=False)
+    assert _shard_bytes(out) == _shard_bytes(str(tmp_path / "clean"))
+    m = Manifest.read(out)
+    assert m.summary["frames_reused"] >= 2 * killed_at and m.summary["frames"] == 24
+    names = sorted(f.rsplit("/", 1)[1] for f in storage.list_files(out))
+    assert names == sorted([e.file for e in m.shards] + ["manifest.json"])
+
+
+def test_report_viz_and_eval_read_s3_shards(s3_env, kitti_sample_root, tmp_path):
+    """Downstream commands take the shard URI as they take a folder."""
+    from monojsg.preprocessing.kitti import preprocess_kitti
+
+    from monojsg.cli import main as cli_main
+
+    _, bucket = s3_env
+    out = storage.join(bucket, "shards")
+    preprocess_kitti(kitti_sample_root, out, frames_per_shard=4, progress=False)
+    assert cli_main(["report", out, "--out-dir", str(tmp_path / "rep"), "--no-progress"]) == 0
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(tmp_path / "rep" / "objects.parquet").num_rows > 0 and (tmp_path / "rep" / "index.html").is_file()
+    assert cli_main(["viz", "noc", out, "--frame-id", "000007", "--out-dir", str(tmp_path / "viz")]) == 0
+    assert list((tmp_path / "viz").glob("*000007*.png"))
