@@ -75,6 +75,21 @@ class LocalS3Server:
                 self._proc.wait()
         self._proc = None
 
+    def cpu_seconds(self) -> float:
+        """CPU time (user + system) the server process has used so far (Linux ``/proc``; 0.0 elsewhere).
+
+        Benchmarks read it around a run: on a small machine the server competes with the job for
+        the same cores, and its share says how much of an object-store slowdown is the test server's.
+        """
+        if self._proc is None:
+            return 0.0
+        try:
+            with open(f"/proc/{self._proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            return 0.0
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def env(self) -> dict[str, str]:
         """Environment variables that point pyarrow (and monojsg subprocesses) at this server."""
         return {**TEST_CREDENTIALS, "AWS_ENDPOINT_URL": self.endpoint}

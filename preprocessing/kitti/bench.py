@@ -141,6 +141,7 @@ def bench_preprocess(
         stores: list[tuple[str, str]] = [("disk", str(tmp))]
         if out_dir:
             stores.append(("uri", out_dir))
+        server = None
         if local_s3:
             from monojsg.testing import LocalS3Server
 
@@ -163,6 +164,7 @@ def bench_preprocess(
                             runs.append(("this", store, base, backend, w))
             for code, store, base, backend, w in runs:
                 out = storage.join(base, f"out{n}_{code}_{backend}_{w}")
+                server_cpu0 = server.cpu_seconds() if server is not None else 0.0
                 if backend == "ray":  # a running cluster of w CPUs, as in real use; the job connects to it
                     with _ray_cluster(w) as address:
                         s = run_job_measured(root, out, w, frames_per_shard,
@@ -191,6 +193,8 @@ def bench_preprocess(
                     "noc_samples": s["noc_samples"],
                     "startup_s": s.get("time_s", {}).get("startup_s"),
                     "time_s": s.get("time_s", {}),
+                    # CPU the local S3 server (moto, on the same cores) spent serving this run
+                    "server_cpu_s": round(server.cpu_seconds() - server_cpu0, 2) if server is not None and store == "s3" else None,
                 })
                 _remove(out)
     return rows
@@ -205,14 +209,15 @@ def _restore_env(key: str, value: str | None) -> None:
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
     head = (f"{'code':>8} {'store':>5} {'backend':>7} {'frames':>7} {'workers':>7} {'frames/s':>9} {'per worker':>10} "
-            f"{'per worker-CPU-s':>16} {'parent CPU ms/frame':>19} {'peak RSS MB':>11} {'process s':>9} {'shards MB':>9}")
+            f"{'per worker-CPU-s':>16} {'parent CPU ms/frame':>19} {'peak RSS MB':>11} {'process s':>9} {'shards MB':>9}"
+            f" {'S3 server CPU s':>15}")
     lines = [head]
     for r in rows:
         cpu = "-" if r["frames_per_worker_cpu_s"] is None else f"{r['frames_per_worker_cpu_s']:.1f}"
         lines.append(f"{r.get('code', 'this'):>8} {r.get('store', 'disk'):>5} {r.get('backend', 'local'):>7} {r['frames']:>7} {r['workers']:>7} "
                      f"{r['frames_per_s']:>9.1f} {r['frames_per_s_per_worker']:>10.1f} {cpu:>16} "
                      f"{r['parent_cpu_ms_per_frame']:>19.1f} {r['peak_rss_mb']:>11.1f} {r['process_s']:>9.1f} "
-                     f"{r['shard_mb']:>9.1f}")
+                     f"{r['shard_mb']:>9.1f} {'-' if r.get('server_cpu_s') is None else r['server_cpu_s']:>15}")
     timed = [r for r in rows if r.get("time_s")]
     if timed:
         keys = ("plan_s", "startup_s", "first_frame_s", "convert_s", "write_s", "close_s", "commit_s", "summary_s")
