@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from jobs import signal_when_committed
 from monojsg.preprocessing.engine import JobError, fingerprint, plan_frame_shards, run_job
 from monojsg.preprocessing.kitti import KittiFrameProcessor, preprocess_kitti, resolve_split
 from monojsg.preprocessing.kitti.pipeline import split_inputs
@@ -133,24 +134,8 @@ def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", str(out),
            "--frames-per-shard", "2", "--workers", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                n = len(json.loads((out / "manifest.json").read_text())["shards"])
-            except (FileNotFoundError, json.JSONDecodeError, KeyError):
-                n = 0
-            if n >= 2:
-                os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
-                break
-            time.sleep(0.01)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    err = err.decode()
-    assert proc.returncode == 130 and "Traceback" not in err and "rerun with --resume" in err, err[-3000:]
+    at, rc, err = signal_when_committed(cmd, out, 2, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
+    assert at is not None and rc == 130 and "Traceback" not in err and "rerun with --resume" in err, err[-3000:]
     m = Manifest.read(out)
     assert 2 <= len(m.shards) < 24 and not list(out.glob("*.tmp"))
     assert sorted(p.name for p in out.glob("*.parquet")) == sorted(s.file for s in m.shards)

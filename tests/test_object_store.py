@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from jobs import signal_when_committed
 
 from monojsg import storage
 from monojsg.schema import records_to_table
@@ -124,12 +125,9 @@ def test_preprocess_waymo_v2_from_s3_equals_local(s3_env, tmp_path):
 
 def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, tmp_path):
     """A job writing to S3 is SIGKILLed mid-way; --resume reuses the committed shards and ends equal to a clean run."""
-    import json
-    import os
     import signal
     import subprocess
     import sys
-    import time
 
     from monojsg.preprocessing.kitti import preprocess_kitti
 
@@ -147,25 +145,8 @@ def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, 
     out = storage.join(bucket, "killed")
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", out,
            "--frames-per-shard", "2", "--workers", "1", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    killed_at = None
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                n = len(json.loads(storage.read_text(storage.join(out, "manifest.json")))["shards"])
-            except (storage.StorageError, json.JSONDecodeError, KeyError):
-                n = 0
-            if n >= 2:
-                killed_at = n
-                os.killpg(proc.pid, signal.SIGKILL)
-                break
-            time.sleep(0.02)
-    finally:
-        if proc.poll() is None and killed_at is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert killed_at is not None and proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    killed_at, rc, err = signal_when_committed(cmd, out, 2)
+    assert killed_at is not None and rc == -signal.SIGKILL, err[-2000:]
     assert len(Manifest.read(out).shards) < 12
     res = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]

@@ -3,17 +3,14 @@ determinism across workers, resume after SIGKILL, the test split and the object/
 
 from __future__ import annotations
 
-import json
-import os
 import shutil
 import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from jobs import signal_when_committed
 from monojsg.preprocessing.engine import JobError
 from monojsg.preprocessing.kitti import inspect_image, preprocess_kitti, resolve_split
 
@@ -229,26 +226,8 @@ def test_resume_after_sigkill(kitti_sample_root, tmp_path):
     make_tree(root, kitti_sample_root, 40)
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir",
            str(tmp_path / "killed"), "--frames-per-shard", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    manifest = tmp_path / "killed" / "manifest.json"
-    deadline = time.monotonic() + 120
-    killed_at = None
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                n = len(json.loads(manifest.read_text())["shards"])
-            except (FileNotFoundError, json.JSONDecodeError, KeyError):
-                n = 0
-            if n >= 3:
-                killed_at = n
-                os.killpg(proc.pid, signal.SIGKILL)
-                break
-            time.sleep(0.005)
-    finally:
-        if proc.poll() is None and killed_at is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert killed_at is not None and proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    killed_at, rc, err = signal_when_committed(cmd, tmp_path / "killed", 3)
+    assert killed_at is not None and rc == -signal.SIGKILL, err[-2000:]
     assert len(Manifest.read(tmp_path / "killed").shards) < 20  # it really was interrupted
     rc = cli_main(cmd[3:] + ["--resume", "--json"])
     assert rc == 0

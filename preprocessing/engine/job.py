@@ -244,7 +244,6 @@ def run_job(
 
         bar = tqdm(total=sum(t.num_frames for t in todo) if known else len(todo), unit="frame" if known else "task",
                    desc=desc or f"{dataset} {split}", dynamic_ncols=True, smoothing=0.05)
-    finished: set[str] = set()
     t_run = time.perf_counter()
     first_frame = [None]
 
@@ -281,7 +280,6 @@ def run_job(
         w["busy_s"] += sum(o.times.get(k, 0.0) for k in ("convert_s", "write_s", "close_s"))
         w["peak_rss_mb"] = max(w["peak_rss_mb"], o.peak_rss_mb)
         committer.add(task.file, o.entry, o.skipped)
-        finished.add(task.file)
         if bar is not None:
             if not known:
                 bar.update(1)
@@ -301,10 +299,19 @@ def run_job(
     finally:
         if bar is not None:
             bar.close()
-        if storage.is_local(out):
-            for t in todo:  # shards cut short by an error or an interrupt
-                if t.file not in finished:
-                    storage.delete(storage.join(out, t.file + ".tmp"))
+        # Shards cut short by an error or an interrupt: their temporary files, and a shard a worker
+        # completed after the parent stopped listening (its outcome never arrived, so the manifest
+        # does not list it). The workers have stopped by now, so nothing writes these names any more;
+        # one listing of the folder finds them, and the folder then holds exactly what the manifest
+        # lists. The manifest's own list decides (an interrupt can land between recording an outcome
+        # and the bookkeeping after it).
+        listed = set(committer.entries)  # what the flush below writes (manifest.shards lags behind it)
+        unfinished = {t.file for t in todo if t.file not in listed}
+        if unfinished:
+            for f in storage.list_files(out):
+                name = f.replace("\\", "/").rsplit("/", 1)[-1]
+                if name in unfinished or (name.endswith(".tmp") and name[: -len(".tmp")] in unfinished):
+                    storage.delete(f)
         committer.flush(force=True)
         if hasattr(executor, "close"):
             executor.close()
