@@ -21,7 +21,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 VPY="$ROOT/.venv/bin/python"
 
-stamp_src="$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)"
+stamp_src="$(cat pyproject.toml setup.py scripts/setup.sh | sha256sum | cut -d' ' -f1)"
 if [ -f .venv/.setup-stamp ] && [ "$(cat .venv/.setup-stamp)" = "$stamp_src" ]; then
   exit 0
 fi
