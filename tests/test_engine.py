@@ -164,7 +164,7 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
         kitti[name] = shas(tmp_path / f"k{name}")
         preprocess_waymo(wroot, tmp_path / f"w{name}", "training", progress=False, **kw)
         waymo[name] = shas(tmp_path / f"w{name}")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
     try:
         s = preprocess_kitti(kitti_sample_root, tmp_path / "kray", frames_per_shard=3, backend="ray", progress=False)
         kitti["ray"] = shas(tmp_path / "kray")

@@ -307,6 +307,10 @@ def _ray_task(runner: TaskRunner, task: ShardTask) -> TaskOutcome:
         return runner(task, None)
 
 
+#: The node address of a Ray instance this process starts itself (no ``--ray-address``): loopback only.
+LOOPBACK = "127.0.0.1"
+
+
 class RayExecutor:
     """One Ray task per shard (see the module docstring).
 
@@ -333,8 +337,10 @@ class RayExecutor:
             from monojsg import storage
 
             kw: dict[str, Any] = {"log_to_driver": False, "include_dashboard": False}
-            if self.address is None and self.num_cpus:
-                kw["num_cpus"] = self.num_cpus
+            if self.address is None:  # a local instance of our own: keep its traffic on the loopback
+                kw["_node_ip_address"] = LOOPBACK
+                if self.num_cpus:
+                    kw["num_cpus"] = self.num_cpus
             if os.environ.get(storage.OPTIONS_ENV):  # --storage-options reach the cluster's workers
                 kw["runtime_env"] = {"env_vars": {storage.OPTIONS_ENV: os.environ[storage.OPTIONS_ENV]}}
             try:

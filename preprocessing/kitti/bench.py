@@ -88,7 +88,7 @@ def _ray_cluster(num_cpus: int) -> Iterator[str]:
     """A local Ray instance of ``num_cpus`` CPUs for the duration of the block; yields its address."""
     import ray
 
-    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
