@@ -152,3 +152,75 @@ def test_ddp_two_gloo_processes_end_with_identical_weights(tmp_path):
     # the ranks saw different data (rank-seeded batches) and still agree: gradients were all-reduced
     log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["iter"] for r in log] == [1, 2, 3]
+
+
+class _NaNOnRank:
+    """A loader that poisons one batch (a NaN depth target) on one rank only."""
+
+    def __init__(self, inner, rank: int, bad_rank: int, bad_position: int) -> None:
+        self.inner, self.rank, self.bad_rank, self.bad_position = inner, rank, bad_rank, bad_position
+
+    def __iter__(self):
+        for i, batch in enumerate(self.inner):
+            if self.rank == self.bad_rank and i == self.bad_position:
+                batch = dict(batch)
+                batch["depth"] = batch["depth"].clone().fill_(float("nan"))
+            yield batch
+
+
+def _ddp_worker_nan(rank: int, world: int, port: int, out_dir: str) -> None:
+    import datetime
+
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
+    # a short timeout: unmatched collectives (the per-rank decision) fail instead of hanging the suite
+    dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
+    try:
+        cfg = tiny_cfg("train.max_iters=3", "train.ckpt_every=0")
+        inner = FakeBatchLoader(num_batches=3, rank=rank, batch_size=1, height=32, width=64, objects_per_image=2)
+        trainer = Trainer(cfg, Path(out_dir) / "run", train_loader=_NaNOnRank(inner, rank, bad_rank=1, bad_position=1))
+        summary = trainer.fit()
+        torch.save({"state": trainer.model.state_dict(), "skipped": summary["skipped_steps"],
+                    "step": trainer.optimizer.state_dict()["state"][0]["step"]}, Path(out_dir) / f"rank{rank}.pt")  # fmt: skip
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_nan_on_one_rank_skips_the_step_on_every_rank(tmp_path):
+    mp.spawn(_ddp_worker_nan, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    r1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    # both ranks skipped iteration 2 (rank 0's loss was finite) and took the same 2 optimizer steps
+    assert r0["skipped"] == r1["skipped"] == 1
+    assert float(r0["step"]) == float(r1["step"]) == 2.0
+    for k in r0["state"]:
+        assert torch.equal(r0["state"][k], r1["state"][k]), k
+        assert torch.isfinite(r0["state"][k].float()).all(), k
+
+
+def test_checkpoint_is_fsynced_before_the_rename_and_the_directory_after(tmp_path, monkeypatch):
+    from monojsg.train import checkpoint as ck
+
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", str(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "last.pt"
+    ck.save_checkpoint(target, {"iteration": 1})
+    kinds = [e[0] for e in events]
+    assert kinds == ["fsync", "replace", "fsync"], events
+    assert Path(events[0][1]).name.startswith(".last.pt.tmp")  # the temporary file's bytes first
+    assert events[1][1] == str(target)
+    assert Path(events[2][1]) == tmp_path.resolve()  # then the directory holding the new name
+    assert ck.load_checkpoint(target)["iteration"] == 1 and not list(tmp_path.glob(".last.pt.tmp*"))

@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from monojsg.storage import fsync_dir
+
 CHECKPOINT_FORMAT = "monojsg-checkpoint"
 CHECKPOINT_VERSION = 1
 
@@ -58,13 +60,22 @@ def _plain(x: Any) -> Any:
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` (plus the format stamp) to ``path`` via a temporary file and rename."""
+    """Write ``payload`` (plus the format stamp) to ``path`` durably: a temporary file, fsynced, renamed,
+    then the directory fsynced — a power cut leaves the old file or the new one, never an empty one."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload}
     tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    torch.save(data, tmp)
-    os.replace(tmp, p)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(data, fh)
+            fh.flush()
+            os.fsync(fh.fileno())  # the bytes are on disk before the name points at them
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(p.parent)  # the rename itself is durable
     return p
 
 

@@ -165,6 +165,7 @@ class Trainer:
         self._log_file = None
         self._loader_restored = False
         self._last_val_iter = -1
+        self.skipped_steps = 0  # non-finite losses (steps skipped on every rank)
 
     # ------------------------------------------------------------------ setup
     def _print(self, msg: str) -> None:
@@ -283,6 +284,17 @@ class Trainer:
         self._print(f"resumed from {path} at iteration {self.iteration} (epoch {self.epoch})")
 
     # ------------------------------------------------------------------ loop
+    def _all_finite(self, total: torch.Tensor) -> bool:
+        """Whether the loss is finite on **every** rank (one all-reduce under DDP).
+
+        The skip decision must be the same on all ranks: a rank that skips its backward while another
+        runs it would leave DDP's gradient all-reduce unmatched (a hang or diverged weights).
+        """
+        flag = torch.isfinite(total.detach()).float().reshape(1)
+        if self.dist.enabled:
+            flag = distr.all_reduce_mean(flag)  # 1.0 exactly iff every rank is finite
+        return bool(flag.item() == 1.0)
+
     def fit(self, resume: str | Path | None = None) -> dict[str, Any]:
         """Train to ``train.max_iters``; returns a summary (final losses, validation metrics, time)."""
         self._setup()
@@ -314,7 +326,7 @@ class Trainer:
                     with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp):
                         outputs = self.net(batch)
                     total, terms = self.model.loss(outputs, batch)
-                    finite = bool(torch.isfinite(total))
+                    finite = self._all_finite(total)
                     self.optimizer.zero_grad(set_to_none=True)
                     if finite:
                         nonfinite = 0
@@ -329,8 +341,10 @@ class Trainer:
                         self.scaler.update()
                     else:
                         nonfinite += 1
+                        self.skipped_steps += 1
                         grad_norm = float("nan")
-                        warnings.warn(f"non-finite loss at iteration {self.iteration}; step skipped", stacklevel=1)
+                        warnings.warn(f"non-finite loss at iteration {self.iteration} (on at least one rank); "
+                                      "step skipped on every rank", stacklevel=1)  # fmt: skip
                         if nonfinite > MAX_NONFINITE_STEPS:
                             raise FloatingPointError(f"{nonfinite} consecutive non-finite losses; stopping")
                     lr = self.optimizer.param_groups[0]["lr"]
@@ -377,6 +391,7 @@ class Trainer:
                 bar.close()
             self._close_logs()
         summary = {"iterations": self.iteration, "epochs": self.epoch, "final": last_record, "val": val_metrics,
+                   "skipped_steps": self.skipped_steps,
                    "seconds": time.perf_counter() - t_start, "work_dir": str(self.work_dir)}  # fmt: skip
         if self.dist.is_main:
             (self.work_dir / "summary.json").write_text(json.dumps(summary, indent=2))
