@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("preprocess", "waymo"): "monojsg.cli.preprocess_waymo",
     ("train", None): "monojsg.cli.train",
     ("infer", None): "monojsg.cli.infer",
+    ("export", None): "monojsg.cli.export",
     ("eval", "kitti"): "monojsg.cli.eval_kitti",
     ("eval", "waymo"): "monojsg.cli.eval_waymo",
     ("viz", "noc"): "monojsg.cli.viz_noc",

@@ -166,7 +166,7 @@ class CenterNet3D(nn.Module):
             def heading_fn(box2d: Tensor) -> Tensor:
                 b, kk = box2d.shape[:2]
                 bidx = torch.arange(b, device=box2d.device).repeat_interleave(kk)
-                return self.heads.heading_roi(image, box2d.reshape(b * kk, 4), bidx).reshape(b, kk, -1)
+                return self.heads.heading_roi(image, box2d.reshape(b * kk, 4), bidx, per_image=kk).reshape(b, kk, -1)
 
         return decode_proposals(outputs, batch, self.cfg, k=k, heading_fn=heading_fn)
 

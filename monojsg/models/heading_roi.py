@@ -44,8 +44,9 @@ class RoiHeadingHead(nn.Module):
         self.features = nn.Sequential(*_block(3, c1, True), *_block(c1, c2, True), *_block(c2, c3, False), nn.AdaptiveAvgPool2d((2, 4)))
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c3 * 8, 128), nn.ReLU(inplace=True), nn.Linear(128, 2 * num_bins))
 
-    def forward(self, image: Tensor, boxes: Tensor, batch_idx: Tensor) -> Tensor:
-        """``image [B, 3, H, W]`` (input image), ``boxes [N, 4]`` (x1, y1, x2, y2 input px), ``batch_idx [N]``."""
+    def forward(self, image: Tensor, boxes: Tensor, batch_idx: Tensor, per_image: int | None = None) -> Tensor:
+        """``image [B, 3, H, W]`` (input image), ``boxes [N, 4]`` (x1, y1, x2, y2 input px), ``batch_idx [N]``;
+        ``per_image``: image-major layout with that many boxes per image (:func:`~monojsg.models.roi.sample_points`)."""
         if boxes.shape[0] == 0:
             return image.new_zeros((0, 2 * self.num_bins))
         h, w = image.shape[-2:]
@@ -53,5 +54,6 @@ class RoiHeadingHead(nn.Module):
         y1 = boxes[:, 1].clamp(0, h - 2)
         x2 = torch.maximum(boxes[:, 2].clamp(max=w - 1), x1 + 2)
         y2 = torch.maximum(boxes[:, 3].clamp(max=h - 1), y1 + 2)
-        crops = roi_align(image.float(), torch.stack([x1, y1, x2, y2], -1), batch_idx, self.roi_size, stride=1, sampling_ratio=2)
+        crops = roi_align(image.float(), torch.stack([x1, y1, x2, y2], -1), batch_idx, self.roi_size, stride=1, sampling_ratio=2,
+                          per_image=per_image)
         return self.fc(self.features(crops))

@@ -35,11 +35,13 @@ REFINE_KEYS = (
 )
 
 
-def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: float = 0.0) -> tuple[Proposals, Tensor]:
+def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: float | None = 0.0) -> tuple[Proposals, Tensor]:
     """The first ``top_k`` decoded detections of each image (score > ``score_threshold``) as :class:`Proposals`.
 
     Args:
         dec: :meth:`CenterNet3D.decode` output (``Tensor[B, k, ...]`` per key, sorted by score).
+        score_threshold: ``None`` keeps all ``top_k`` of every image (image-major, ``min(top_k, k)`` each:
+            the static layout of the ONNX export).
     Returns:
         the proposals (N in all) and their slot ``b·k + j`` in the flattened decode output ``Tensor[N]``.
     """
@@ -47,14 +49,15 @@ def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: flo
     kk = min(top_k, k)
     B = dec["score"].shape[0]
     bidx = torch.arange(B, device=dec["score"].device)[:, None].expand(B, kk)
-    sel = (dec["score"][:, :kk] > score_threshold).reshape(-1)
+    sel = None if score_threshold is None else (dec["score"][:, :kk] > score_threshold).reshape(-1)
 
     def flat(name: str) -> Tensor:
         v = dec[name][:, :kk]
-        return v.reshape(B * kk, *v.shape[2:])[sel]
+        v = v.reshape(B * kk, *v.shape[2:])
+        return v if sel is None else v[sel]
 
     props = Proposals(
-        batch_idx=bidx.reshape(-1)[sel],
+        batch_idx=bidx.reshape(-1) if sel is None else bidx.reshape(-1)[sel],
         box2d=flat("box2d"),
         centre_uv=flat("center_3d"),
         depth=flat("depth"),
@@ -64,8 +67,21 @@ def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: flo
         cls=flat("cls"),
         score=flat("score"),
     )
-    slot = (bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B))[sel]
-    return props, slot
+    slot = bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B)
+    return props, (slot if sel is None else slot[sel])
+
+
+def with_depth(dec: dict[str, Tensor], depth: Tensor, P2: Tensor) -> dict[str, Tensor]:
+    """The decode dict with ``depth [B, k]`` replaced (e.g. by the refined depth).
+
+    The gravity centre is unprojected from the same projected centre, ``rotation_y`` recomputed from
+    the predicted alpha, the bottom centre from the decoded dims; class, dims and 2D box are kept.
+    """
+    B, k = depth.shape
+    P = P2.float().to(depth.device)[:, None].expand(B, k, 3, 4)
+    centre = unproject(dec["center_3d"], depth, P)
+    return {**dec, "depth": depth, "rotation_y": alpha_to_ry(dec["alpha"], centre[..., 0], centre[..., 2]),
+            "location": bottom_centre(centre, dec["dims"])}  # fmt: skip
 
 
 class MonoJSG(CenterNet3D):
@@ -197,10 +213,5 @@ class MonoJSG(CenterNet3D):
             B = dec["depth"].shape[0]
             depth = dec["depth"].reshape(B * k).clone()
             depth[slots] = outputs["refine_depth"][det].to(depth.dtype)
-            depth = depth.reshape(B, k)
-            P2 = batch["P2"].float().to(depth.device)[:, None].expand(B, k, 3, 4)
-            centre = unproject(dec["center_3d"], depth, P2)
-            dec["depth"] = depth
-            dec["rotation_y"] = alpha_to_ry(dec["alpha"], centre[..., 0], centre[..., 2])
-            dec["location"] = bottom_centre(centre, dec["dims"])
+            dec = with_depth(dec, depth.reshape(B, k), batch["P2"])
         return proposals_to_kitti(dec, batch, self.cfg.classes, self.cfg.decode.score_threshold)

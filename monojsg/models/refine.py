@@ -160,12 +160,14 @@ class DepthRefiner(nn.Module):
         step = depth_step(proposals.sigma, cfg.sampling, cfg.lam, cfg.uniform_step, cfg.min_step, cfg.max_step)
         return step, candidate_depths(proposals.depth, step, cfg.num_candidates)
 
-    def geometry(self, noc_map: Tensor, P2: Tensor, proposals: Proposals, z_cand: Tensor) -> dict[str, Tensor]:
+    def geometry(self, noc_map: Tensor, P2: Tensor, proposals: Proposals, z_cand: Tensor,
+                 per_image: int | None = None) -> dict[str, Tensor]:
         """ROI pixel positions ``p``, ROI NOC and their projections ``p̂`` at every candidate."""
         cfg = self.cfg
         boxes = proposals.box2d
         p = roi_bin_centres(boxes, cfg.roi_size)  # [N, H, W, 2]
-        noc = roi_align(noc_map, boxes, proposals.batch_idx, cfg.roi_size, self.noc_stride, cfg.sampling_ratio)
+        noc = roi_align(noc_map, boxes, proposals.batch_idx, cfg.roi_size, self.noc_stride, cfg.sampling_ratio,
+                        per_image=per_image)
         noc = noc.permute(0, 2, 3, 1)  # [N, H, W, 3]
         P = P2[proposals.batch_idx].to(noc.dtype)
         centres = candidate_centres(proposals.centre_uv, z_cand, P)
@@ -179,11 +181,13 @@ class DepthRefiner(nn.Module):
             "P": P,
         }
 
-    def sample_features(self, fmap: Tensor, stride: int, proposals: Proposals, geo: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def sample_features(self, fmap: Tensor, stride: int, proposals: Proposals, geo: dict[str, Tensor],
+                        per_image: int | None = None) -> tuple[Tensor, Tensor]:
         """``F(p)`` by ROI align ``[N, C, H, W]`` and ``F(p̂_i)`` ``[N, C, D, H, W]`` (both bilinear, differentiable)."""
         cfg = self.cfg
-        fp = roi_align(fmap, proposals.box2d, proposals.batch_idx, cfg.roi_size, stride, cfg.sampling_ratio)
-        fq = sample_points(fmap, geo["phat"], proposals.batch_idx, stride)
+        fp = roi_align(fmap, proposals.box2d, proposals.batch_idx, cfg.roi_size, stride, cfg.sampling_ratio,
+                       per_image=per_image)
+        fq = sample_points(fmap, geo["phat"], proposals.batch_idx, stride, per_image=per_image)
         return fp, fq
 
     # -- forward -----------------------------------------------------------------------------
@@ -196,6 +200,7 @@ class DepthRefiner(nn.Module):
         proposals: Proposals,
         image: Tensor | None = None,
         noc_weight: Tensor | None = None,
+        per_image: int | None = None,
     ) -> dict[str, Tensor]:
         """Refine the proposals' depths.
 
@@ -206,6 +211,9 @@ class DepthRefiner(nn.Module):
             proposals: :class:`Proposals` (N in all).
             image: ``Tensor[B, 3, H_in, W_in]`` (needed for the photometric features).
             noc_weight: optional ``Tensor[B, 1, Hn, Wn]`` NOC confidence in [0, 1] weighting the constraint energies.
+            per_image: the proposals are image-major, exactly this many per image (the top-K of each
+                image): every sampling is one ``grid_sample`` over the batch and the network runs
+                unchunked — a static graph (ONNX export), the same values.
         Returns:
             ``step [N]``, ``z_cand [N, D]``, ``depth [N]`` (refined), ``log_sigma [N]`` (of the refined depth, m),
             and ``prob [N, D]`` (network) or ``energy [N, D]`` (constraint modes).
@@ -233,14 +241,14 @@ class DepthRefiner(nn.Module):
             if image is None:
                 raise ValueError("refine.features includes 'photo' but no image was given")
             maps.append((image, 1))
-        chunk = cfg.chunk_size if cfg.chunk_size > 0 else n
+        chunk = cfg.chunk_size if cfg.chunk_size > 0 and per_image is None else n
         logits_all, scale_all = [], []
         for start in range(0, n, chunk):
             sub = proposals[start : start + chunk]
-            geo = self.geometry(noc_map, P2, sub, z_cand[start : start + chunk])
+            geo = self.geometry(noc_map, P2, sub, z_cand[start : start + chunk], per_image)
             fps, fqs = [], []
             for fmap, stride in maps:
-                fp, fq = self.sample_features(fmap, stride, sub, geo)
+                fp, fq = self.sample_features(fmap, stride, sub, geo, per_image)
                 fps.append(fp)
                 fqs.append(fq)
             feat_p = torch.cat(fps, 1) if fps else None

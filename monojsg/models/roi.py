@@ -31,6 +31,7 @@ def sample_points(
     batch_idx: Tensor,
     stride: int,
     padding_mode: str = "zeros",
+    per_image: int | None = None,
 ) -> Tensor:
     """Bilinearly sample a batched map at per-proposal positions (differentiable in features and points).
 
@@ -40,6 +41,10 @@ def sample_points(
         batch_idx: ``Tensor[N]`` (int64) image of each proposal.
         stride: the map's stride w.r.t. the input image (1 for the image itself).
         padding_mode: ``grid_sample`` padding outside the map (``zeros`` by default).
+        per_image: when the proposals are laid out image-major with exactly ``per_image`` per image
+            (``batch_idx == arange(B).repeat_interleave(per_image)``, e.g. the top-K of every image), one
+            ``grid_sample`` over the whole batch replaces the per-image loop: the same values, no
+            data-dependent control flow (a static graph for the ONNX export). ``batch_idx`` is then unused.
     Returns:
         ``Tensor[N, C, *S]``.
     """
@@ -53,6 +58,12 @@ def sample_points(
     if n == 0:
         return out.reshape(n, C, *spatial)
     grid = pixels_to_grid(flat, Hf, Wf, stride)
+    if per_image is not None:
+        if n != B * per_image:
+            raise ValueError(f"per_image={per_image}: expected {B * per_image} proposals for {B} images, got {n}")
+        grid = grid.reshape(B, per_image, flat.shape[1], 2)
+        sampled = F.grid_sample(features, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False)
+        return sampled.permute(0, 2, 1, 3).reshape(n, C, *spatial)  # [B, C, K, P] -> [B·K, C, *S]
     pieces, order = [], []
     for b in torch.unique(batch_idx).tolist():
         sel = (batch_idx == b).nonzero(as_tuple=True)[0]
@@ -99,6 +110,7 @@ def roi_align(
     output_size: tuple[int, int],
     stride: int,
     sampling_ratio: int = 1,
+    per_image: int | None = None,
 ) -> Tensor:
     """ROI align (bilinear, average of ``s × s`` samples per bin) written with ``grid_sample``.
 
@@ -108,9 +120,10 @@ def roi_align(
         batch_idx: ``Tensor[N]`` image index of each box.
         output_size: ``(H, W)`` bins.
         sampling_ratio: samples per bin and axis.
+        per_image: image-major layout with this many boxes per image (see :func:`sample_points`).
     Returns:
         ``Tensor[N, C, H, W]``.
     """
     grid = roi_grid(boxes, output_size, sampling_ratio)  # [N, H, W, s, s, 2]
-    sampled = sample_points(features, grid, batch_idx, stride)  # [N, C, H, W, s, s]
+    sampled = sample_points(features, grid, batch_idx, stride, per_image=per_image)  # [N, C, H, W, s, s]
     return sampled.mean(dim=(-1, -2))
