@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 from pathlib import Path
@@ -224,3 +225,42 @@ def test_checkpoint_is_fsynced_before_the_rename_and_the_directory_after(tmp_pat
     assert events[1][1] == str(target)
     assert Path(events[2][1]) == tmp_path.resolve()  # then the directory holding the new name
     assert ck.load_checkpoint(target)["iteration"] == 1 and not list(tmp_path.glob(".last.pt.tmp*"))
+
+
+def test_amp_modes_resolve_and_bf16_trains_on_cpu(tmp_path):
+    from monojsg.train.trainer import resolve_amp, resolve_channels_last
+
+    cpu = torch.device("cpu")
+    assert resolve_amp("auto", cpu) is None and resolve_amp(False, cpu) is None and resolve_amp(True, cpu) is None
+    assert resolve_amp("bf16", cpu) == torch.bfloat16 and resolve_amp("fp16", cpu) == torch.float16
+    with pytest.raises(ValueError, match="train.amp"):
+        resolve_amp("fp8", cpu)
+    assert not resolve_channels_last("auto", cpu) and resolve_channels_last("on", cpu)
+    cfg = tiny_cfg("train.max_iters=3", "train.ckpt_every=0", "train.amp=bf16", "train.channels_last=on")
+    loader = FakeBatchLoader(num_batches=3, batch_size=1, height=32, width=64, objects_per_image=2)
+    trainer = Trainer(cfg, tmp_path, train_loader=loader)
+    summary = trainer.fit()
+    assert trainer.amp_dtype == torch.bfloat16 and summary["skipped_steps"] == 0
+    assert len(trainer.step_times) == 3 and all(w >= 0 and s > 0 and n == 1 for w, s, n in trainer.step_times)
+    log = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["loss"]) and "data_wait_s" in r for r in log)
+    # under autocast the heads' regressions stay float32 (a bf16 depth logit would step 1.6 % of z)
+    model = trainer.model.eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(FakeBatchLoader(num_batches=1, batch_size=1, height=32, width=64).__iter__().__next__())
+    assert out["depth"].dtype == torch.float32 and out["noc"].dtype == torch.float32
+    assert out["features"].dtype == torch.bfloat16
+
+
+def test_bench_train_reports_throughput_and_data_wait(tmp_path, capsys):
+    from monojsg.cli import main
+
+    out = tmp_path / "bench.json"
+    sets = ["model.heads.head_conv=8", "model.backbone.channels=[8,8,16,16,32,32]", "data.batch_size=1",
+            "data.loader.input_size=[32,64]", "data.loader.max_objects=4"]  # fmt: skip
+    assert main(["bench", "train", "synth", "--fake", "--iters", "2", "--warmup", "1", "--threads", "1",
+                 "--json", str(out), "--set", *sets]) == 0  # fmt: skip
+    assert "it/s" in capsys.readouterr().out
+    (row,) = json.loads(out.read_text())
+    assert row["iters"] == 2 and row["iterations_per_s"] > 0 and row["samples_per_s"] == pytest.approx(row["iterations_per_s"])
+    assert 0.0 <= row["data_wait_share"] < 1.0 and row["peak_rss_mb"] > 0 and row["amp_dtype"] == "float32"

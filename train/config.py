@@ -70,7 +70,17 @@ class TrainLoopConfig:
     ckpt_every: int = 500
     keep_checkpoints: int = 3  # periodic checkpoints kept besides last.pt
     val_every: int = 0  # 0: validate only at the end (when val_shards are set)
-    amp: bool = True  # used on CUDA only
+    #: mixed precision of the forward pass: ``auto`` (bf16 on CUDA, off on CPU), ``bf16``, ``fp16``
+    #: (with a gradient scaler) or ``off``; ``true`` / ``false`` (older configs) mean ``auto`` / ``off``.
+    #: bf16 autocast works on CPU too when asked for explicitly.
+    amp: bool | str = "auto"
+    #: channels-last (NHWC) model and images: ``auto`` (on CUDA only), ``on``, ``off``.
+    channels_last: bool | str = "auto"
+    #: ``torch.backends.cudnn.benchmark`` on CUDA (ignored with ``deterministic``, which needs it off).
+    cudnn_benchmark: bool = True
+    #: ``torch.compile`` the backbone and the heads in place (parameter names unchanged).
+    compile: bool = False
+    compile_mode: str = "default"  # torch.compile mode: default | reduce-overhead | max-autotune
     deterministic: bool = True
     tensorboard: bool = True
     progress: bool = True

@@ -3,7 +3,7 @@
 The trainer only calls ``model(batch)``, ``model.loss(outputs, batch)`` and
 ``model.predict(batch, outputs)``, so stage 2 (``model.refine.enabled``) needs no change here.
 
-Per iteration: forward (AMP on CUDA), loss, backward, gradient clipping, AdamW step, LR schedule
+Per iteration: forward (autocast per ``train.amp``: bf16 on CUDA by default), loss, backward, gradient clipping, AdamW step, LR schedule
 step. Every ``log_every`` iterations a JSONL record (``log.jsonl``) and TensorBoard scalars
 (``tb/``) with every loss term, the LR and samples/s; a tqdm bar shows the loss. Checkpoints
 (``last.pt`` and ``iter_XXXXXXX.pt``) hold model, optimizer, scheduler, scaler, epoch, iteration,
@@ -87,10 +87,48 @@ def seed_everything(seed: int, deterministic: bool = True) -> None:
         torch.backends.cudnn.benchmark = False
 
 
-def move_to(batch: dict, device: torch.device) -> dict:
-    if device.type == "cpu":
-        return batch
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+#: ``train.amp`` values → autocast dtype (``None``: full precision).
+AMP_MODES = ("auto", "bf16", "fp16", "off")
+
+
+def resolve_amp(mode: bool | str, device: torch.device) -> torch.dtype | None:
+    """``train.amp`` → the autocast dtype on ``device``: ``auto`` is bf16 on CUDA (fp16 where the GPU
+    has no bf16) and off on CPU; ``bf16`` / ``fp16`` are honoured on CPU too; ``true`` / ``false`` are
+    ``auto`` / ``off``.
+
+    Raises:
+        ValueError naming ``train.amp`` for anything else.
+    """
+    if isinstance(mode, bool):
+        mode = "auto" if mode else "off"
+    mode = str(mode).lower()
+    if mode not in AMP_MODES:
+        raise ValueError(f"train.amp must be one of {AMP_MODES} (or true/false), got {mode!r}")
+    if mode == "off" or (mode == "auto" and device.type != "cuda"):
+        return None
+    if mode == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.bfloat16 if mode == "bf16" else torch.float16
+
+
+def resolve_channels_last(mode: bool | str, device: torch.device) -> bool:
+    """``train.channels_last``: ``auto`` (CUDA only), ``on`` / ``true``, ``off`` / ``false``."""
+    if isinstance(mode, bool):
+        return mode
+    mode = str(mode).lower()
+    if mode not in ("auto", "on", "off"):
+        raise ValueError(f"train.channels_last must be auto, on or off, got {mode!r}")
+    return mode == "on" or (mode == "auto" and device.type == "cuda")
+
+
+def move_to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
+    """The batch's tensors on ``device``: non-blocking copies (the shard loader pins its batches on
+    CUDA), the image in channels-last layout when asked."""
+    if device.type != "cpu":
+        batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    if channels_last and torch.is_tensor(batch.get("image")) and batch["image"].dim() == 4:
+        batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
+    return batch
 
 
 def build_initialised_model(cfg: ExperimentConfig, log=print) -> nn.Module:
@@ -166,6 +204,8 @@ class Trainer:
         self._loader_restored = False
         self._last_val_iter = -1
         self.skipped_steps = 0  # non-finite losses (steps skipped on every rank)
+        #: per iteration: (seconds waiting for the batch, seconds of the step, images over all ranks)
+        self.step_times: list[tuple[float, float, int]] = []
 
     # ------------------------------------------------------------------ setup
     def _print(self, msg: str) -> None:
@@ -183,7 +223,19 @@ class Trainer:
             from .data import build_loader
 
             self.val_loader = build_loader(cfg, "val", self.dist)
+        tc = cfg.train
+        self.amp_dtype = resolve_amp(tc.amp, self.device)
+        self.channels_last = resolve_channels_last(tc.channels_last, self.device)
+        if self.device.type == "cuda":
+            # cudnn autotuning picks the fastest kernels per input shape; determinism needs it off
+            torch.backends.cudnn.benchmark = bool(tc.cudnn_benchmark and not tc.deterministic)
         self.model = build_initialised_model(cfg, self._print).to(self.device)
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)  # 4-D weights only
+        if tc.compile:
+            # in place: the module keeps its parameter names (checkpoints stay loadable without it)
+            for part in ("backbone", "heads"):
+                getattr(self.model, part).compile(mode=tc.compile_mode)
         self.net: nn.Module = self.model
         if self.dist.enabled:
             self.net = nn.parallel.DistributedDataParallel(
@@ -200,8 +252,9 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay,
                                            fused=True)  # fused kernel: ~2.5× faster than the default on CPU too
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, WarmupSchedule(oc, cfg.train.max_iters))
-        self.use_amp = bool(cfg.train.amp and self.device.type == "cuda")
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self.use_amp = self.amp_dtype is not None
+        # a loss scaler only for fp16 (bf16 has float32's exponent range)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype == torch.float16)
         if self.dist.is_main:
             self.work_dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.work_dir / "config.yaml")
@@ -318,12 +371,14 @@ class Trainer:
                     self.train_loader.set_epoch(self.epoch)
                 self._loader_restored = False
                 got_batch = False
+                t_ready = time.perf_counter()
                 for batch in self.train_loader:
                     got_batch = True
                     t0 = time.perf_counter()
-                    batch = move_to(batch, self.device)
+                    data_wait = t0 - t_ready  # time spent waiting for this batch
+                    batch = move_to(batch, self.device, self.channels_last)
                     set_train_mode(self.model, self.cfg.model)
-                    with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp):
+                    with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.use_amp):
                         outputs = self.net(batch)
                     total, terms = self.model.loss(outputs, batch)
                     finite = self._all_finite(total)
@@ -352,6 +407,7 @@ class Trainer:
                     self.iteration += 1
                     dt = time.perf_counter() - t0
                     n_img = int(batch["image"].shape[0]) * self.dist.world_size
+                    self.step_times.append((data_wait, dt, n_img))
                     if self.iteration % tc.log_every == 0 or self.iteration == tc.max_iters:
                         names = list(terms)
                         vals = distr.all_reduce_mean(
@@ -360,6 +416,7 @@ class Trainer:
                         last_record = {"iter": self.iteration, "epoch": self.epoch, "lr": lr, "loss": vals[0],
                                        **{f"loss/{k}": v for k, v in zip(names, vals[1:])},
                                        "grad_norm": grad_norm, "samples_per_s": n_img / max(dt, 1e-9),
+                                       "data_wait_s": data_wait,
                                        "time": time.perf_counter() - t_start}  # fmt: skip
                         self._write_record(last_record)
                         for cb in self.callbacks:
@@ -373,6 +430,7 @@ class Trainer:
                         val_metrics = self.validate()
                     if self.iteration >= tc.max_iters:
                         break
+                    t_ready = time.perf_counter()
                 else:
                     self.epoch += 1
                     stalled_epochs = 0 if got_batch else stalled_epochs + 1

@@ -39,6 +39,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("bench", "synth"): "monojsg.cli.bench_synth",
     ("bench", "loader"): "monojsg.cli.bench_loader",
     ("bench", "model"): "monojsg.cli.bench_model",
+    ("bench", "train"): "monojsg.cli.bench_train",
     ("bench", "eval-kitti"): "monojsg.cli.bench_eval_kitti",
     ("bench", "eval-waymo"): "monojsg.cli.bench_eval_waymo",
     ("bench", "preprocess-waymo"): "monojsg.cli.bench_preprocess_waymo",

@@ -72,7 +72,13 @@ def decode_proposals(
         ``alpha``, ``rotation_y``, ``location`` (bottom centre, ``[.., 3]``), ``box2d`` (input px,
         ``[.., 4]``).
     """
-    k = cfg.decode.max_detections if k is None else k
+    # geometry in float32 even inside an autocast region (einsum / matmul would otherwise run in bf16)
+    with torch.autocast(outputs["heatmap"].device.type, enabled=False):
+        return _decode_proposals(outputs, batch, cfg, cfg.decode.max_detections if k is None else k, heading_fn)
+
+
+def _decode_proposals(outputs: dict[str, Tensor], batch: dict, cfg: ModelConfig, k: int,
+                      heading_fn: Callable[[Tensor], Tensor] | None) -> dict[str, Tensor]:
     heat = torch.sigmoid(outputs["heatmap"].float())
     b, c, h, w = heat.shape
     down = batch["image"].shape[-1] / w

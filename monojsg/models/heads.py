@@ -22,10 +22,28 @@ noc           3 (+1)      NOC (x along length, y along height, z along width) (+
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from .config import HeadConfig
 from .heading_roi import RoiHeadingHead
+
+
+class _Head(nn.Sequential):
+    """3×3 conv → ReLU → 1×1 conv whose output conv runs in float32 under autocast.
+
+    The regressed quantities (depth logit, offsets, dims, NOC) then keep float32 resolution: in bf16
+    a depth logit near −3.7 (40 m) has a step of 1/64, i.e. 1.6 % of the depth. The hidden 3×3 conv,
+    which holds the cost, stays in the autocast dtype. Parameter names are those of the plain
+    ``nn.Sequential`` (``0.weight``, ``2.weight``), so older checkpoints load unchanged.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self[1](self[0](x))
+        if torch.is_autocast_enabled(h.device.type):
+            with torch.autocast(h.device.type, enabled=False):
+                return self[2](h.float())
+        return self[2](h)
 
 
 def _head(in_ch: int, mid: int, out_ch: int, bias: float = 0.0, out_std: float = 0.001) -> nn.Sequential:
@@ -33,7 +51,7 @@ def _head(in_ch: int, mid: int, out_ch: int, bias: float = 0.0, out_std: float =
     gets CenterNet's N(0, 0.001): with CenterNet's small init on *both* convs the hidden ReLUs die
     within a few hundred AdamW steps at the paper's learning rate, and the head then outputs a constant
     (observed for the heading head on the synthetic default)."""
-    head = nn.Sequential(nn.Conv2d(in_ch, mid, 3, padding=1, bias=True), nn.ReLU(inplace=True), nn.Conv2d(mid, out_ch, 1))
+    head = _Head(nn.Conv2d(in_ch, mid, 3, padding=1, bias=True), nn.ReLU(inplace=True), nn.Conv2d(mid, out_ch, 1))
     nn.init.kaiming_normal_(head[0].weight, nonlinearity="relu")
     nn.init.zeros_(head[0].bias)
     nn.init.normal_(head[-1].weight, std=out_std)

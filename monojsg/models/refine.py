@@ -222,11 +222,15 @@ class DepthRefiner(nn.Module):
         if cfg.detach_geometry:
             proposals = proposals.detach()
             noc_map = noc_map.detach()
-        step, z_cand = self.candidates(proposals)
+        dev = proposals.depth.device.type
+        with torch.autocast(dev, enabled=False):  # candidates and geometry in float32 under autocast
+            step, z_cand = self.candidates(proposals)
         n = len(proposals)
         out: dict[str, Tensor] = {"step": step, "z_cand": z_cand}
         if cfg.constraint != "none":
-            out["energy"] = self._constraint_energy(features, noc_map, P2, proposals, z_cand, noc_weight)
+            with torch.autocast(dev, enabled=False):
+                out["energy"] = self._constraint_energy(features.float(), noc_map.float(), P2.float(), proposals, z_cand,
+                                                        noc_weight)  # fmt: skip
             out["depth"] = argmin_depth(out["energy"], z_cand)
             out["log_sigma"] = torch.log(proposals.sigma.clamp(min=1e-3))
             return out
@@ -245,7 +249,8 @@ class DepthRefiner(nn.Module):
         logits_all, scale_all = [], []
         for start in range(0, n, chunk):
             sub = proposals[start : start + chunk]
-            geo = self.geometry(noc_map, P2, sub, z_cand[start : start + chunk], per_image)
+            with torch.autocast(dev, enabled=False):
+                geo = self.geometry(noc_map.float(), P2.float(), sub, z_cand[start : start + chunk], per_image)
             fps, fqs = [], []
             for fmap, stride in maps:
                 fp, fq = self.sample_features(fmap, stride, sub, geo, per_image)
@@ -257,13 +262,13 @@ class DepthRefiner(nn.Module):
             logits, log_scale = self.net(volume)
             logits_all.append(logits)
             scale_all.append(log_scale)
-        logits = torch.cat(logits_all)
+        logits = torch.cat(logits_all).float()
         prob = logits.softmax(dim=1)
         offsets = candidate_offsets(cfg.num_candidates, step)
         delta = (step[:, None] * prob * offsets[None]).sum(dim=1)  # Σ_i Δz·σ_i·(i − D/2)
         out["prob"] = prob
         out["depth"] = proposals.depth + delta
-        out["log_sigma"] = torch.log(step.clamp(min=1e-6)) + torch.cat(scale_all)
+        out["log_sigma"] = torch.log(step.clamp(min=1e-6)) + torch.cat(scale_all).float()
         return out
 
     def _constraint_energy(

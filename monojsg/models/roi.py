@@ -46,12 +46,15 @@ def sample_points(
             ``grid_sample`` over the whole batch replaces the per-image loop: the same values, no
             data-dependent control flow (a static graph for the ONNX export). ``batch_idx`` is then unused.
     Returns:
-        ``Tensor[N, C, *S]``.
+        ``Tensor[N, C, *S]`` (float32 for half-precision features: the positions stay float32).
     """
     if points.shape[-1] != 2:
         raise ValueError(f"points must end in 2 (u, v), got {tuple(points.shape)}")
     n = points.shape[0]
     spatial = points.shape[1:-1]
+    if features.dtype in (torch.float16, torch.bfloat16):
+        # sample positions in half precision would be off by pixels (bf16 has 8 bits of mantissa)
+        features = features.float()
     B, C, Hf, Wf = features.shape
     flat = points.reshape(n, -1, 2).to(features.dtype)
     out = features.new_zeros((n, C, flat.shape[1]))
