@@ -97,3 +97,17 @@ def test_infer_reports_a_bad_checkpoint(tmp_path, shards, capsys):
     bad.write_bytes(b"not a checkpoint")
     assert main(["infer", str(bad), "--shards", str(shards), "--out-dir", str(tmp_path / "o")]) == 2
     assert "bad.pt" in capsys.readouterr().err
+
+
+def test_infer_with_lidar_noc_is_the_diagnostic_setting(shards, tmp_path):
+    from monojsg.cli import main
+
+    ckpt = _checkpoint(tmp_path / "stage2.pt")
+    out = tmp_path / "lidar"
+    assert main(["infer", str(ckpt), "--shards", str(shards), "--out-dir", str(out), "--no-progress", "--depth-report",
+                 "--noc-source", "lidar", "--noc-noise", "0.0"]) == 0  # fmt: skip
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["noc_source"] == "lidar" and timing["noc_noise"] == 0.0
+    rep = json.loads((out / "depth_report.json").read_text())
+    # the cost volume's NOC equals the lidar targets at the lidar cells; the head's (untrained) does not
+    assert rep["noc_source"] == "lidar" and rep["refine_noc_l1"] == 0.0 and rep["head_noc_l1"] > 0.05

@@ -16,6 +16,9 @@ refined depth combined with the proposal's class, dimensions, yaw and projected 
 runs the detector alone (same weights; the refinement is not even built), for the comparison.
 Override any model option with --set, e.g. `--set model.refine.constraint=dense-geo` (depth by
 constraint, Table 4) or `--set model.refine.top_k=50`.
+
+--noc-source lidar / --noc-noise / --noc-dropout are DIAGNOSTICS (docs/refinement.md): they
+control the NOC the cost volume sees, and 'lidar' uses the shards' lidar at test time.
 """
 
 
@@ -38,6 +41,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--match-iou), |depth error| before (proposal depth) and after refinement "
                              "(needs shards with labels and the refinement on)")
     parser.add_argument("--match-iou", type=float, default=0.5, help="2D IoU for --depth-report matching (0.5)")
+    parser.add_argument("--noc-source", choices=["predicted", "lidar"], default=None,
+                        help="DIAGNOSTIC (model.refine.noc_source): 'lidar' feeds the cost volume the shards' lidar "
+                             "NOC where a lidar target exists (the head's elsewhere), i.e. it USES LIDAR AT TEST "
+                             "TIME; never report it as a monocular result (default: the checkpoint's)")
+    parser.add_argument("--noc-noise", type=float, default=None,
+                        help="DIAGNOSTIC (model.refine.noc_noise): Gaussian sigma on each NOC component of the cost volume")
+    parser.add_argument("--noc-dropout", type=float, default=None,
+                        help="DIAGNOSTIC (model.refine.noc_dropout): share of NOC cells replaced by uniform values")
+    parser.add_argument("--seed", type=int, default=0, help="torch seed (the NOC noise / dropout draws)")
 
 
 def _peak_rss_mb() -> float:
@@ -76,6 +88,10 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for key in ("noc_source", "noc_noise", "noc_dropout"):
+        if getattr(args, key) is not None:
+            setattr(cfg.model.refine, key, getattr(args, key))
+    torch.manual_seed(args.seed)
     was_refined = cfg.model.refine.enabled
     if args.no_refine:
         cfg.model.refine.enabled = False
@@ -128,7 +144,11 @@ def run(args: argparse.Namespace) -> int:
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             t1 = time.perf_counter()
-            outputs = model(batch)
+            try:
+                outputs = model(batch)
+            except KeyError as exc:  # e.g. noc_source=lidar on shards without lidar NOC
+                print(f"error: {args.shards}: {exc.args[0]}", file=sys.stderr)
+                return 2
             dets = model.predict(batch, outputs)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
@@ -157,6 +177,9 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint_has_refinement": was_refined,
         "constraint": cfg.model.refine.constraint if refine else None,
         "top_k": cfg.model.refine.top_k if refine else None,
+        "noc_source": cfg.model.refine.noc_source if refine else None,
+        "noc_noise": cfg.model.refine.noc_noise if refine else None,
+        "noc_dropout": cfg.model.refine.noc_dropout if refine else None,
         "frames": n_written,
         "objects": n_objects,
         "device": str(device),
@@ -180,6 +203,8 @@ def run(args: argparse.Namespace) -> int:
         from monojsg.models.refine_eval import format_depth_report
 
         rep = {"checkpoint": str(args.checkpoint), "shards": str(args.shards), "overrides": list(args.overrides),
+               "noc_source": cfg.model.refine.noc_source, "noc_noise": cfg.model.refine.noc_noise,
+               "noc_dropout": cfg.model.refine.noc_dropout,
                "sampling": cfg.model.refine.sampling, "lam": cfg.model.refine.lam,
                "uniform_step": cfg.model.refine.uniform_step, **depth_rep.summary()}
         tmp = out_dir / ".depth_report.json.tmp"

@@ -148,6 +148,14 @@ class RefineConfig:
     detach_geometry: bool = True
     #: refinement loss weight (Laplacian √2/σ·|ẑ_refine − z*| + log σ).
     loss_weight: float = 1.0
+    #: NOC map of the cost volume: ``predicted`` (the NOC head; the method) or ``lidar`` — a
+    #: DIAGNOSTIC that uses lidar at test time: the shard's lidar NOC where a lidar target exists, the
+    #: head's elsewhere (``monojsg.models.noc_source``; ``monojsg diagnose refine-curve``).
+    noc_source: str = "predicted"
+    #: diagnostic: Gaussian σ added to each NOC component of the cost volume's map.
+    noc_noise: float = 0.0
+    #: diagnostic: share of the cost volume's NOC cells replaced by a uniform value in [−1, 1]³.
+    noc_dropout: float = 0.0
 
 
 @dataclass

@@ -25,6 +25,7 @@ from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
 from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss
+from .noc_source import NOC_SOURCES, noc_l1, refinement_noc
 from .refine import DepthRefiner
 from .refine_eval import box_iou_2d_torch
 
@@ -89,6 +90,11 @@ class MonoJSG(CenterNet3D):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__(cfg)
+        rc = cfg.refine
+        if rc.noc_source not in NOC_SOURCES:
+            raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {rc.noc_source!r}")
+        if rc.noc_noise < 0 or not 0 <= rc.noc_dropout <= 1:
+            raise ValueError(f"model.refine.noc_noise must be >= 0 and noc_dropout in [0, 1] (got {rc.noc_noise}, {rc.noc_dropout})")
         self.refiner = DepthRefiner(cfg.refine, self.feature_channels, feature_stride=cfg.down_ratio, noc_stride=cfg.down_ratio)
 
     # ------------------------------------------------------------------ proposals
@@ -158,7 +164,14 @@ class MonoJSG(CenterNet3D):
         if self.training and self.cfg.refine.gt_jitter and "mask" in batch:
             props = Proposals.cat([props, self._gt_proposals(out, batch)])
         noc_weight = None
-        ref = self.refiner(out["features"], out["noc"], batch["P2"].float(), props, image=batch["image"], noc_weight=noc_weight)
+        rc = self.cfg.refine
+        noc = out["noc"]
+        if rc.noc_source != "predicted" or rc.noc_noise > 0 or rc.noc_dropout > 0:  # the diagnostic settings
+            noc = refinement_noc(noc.detach(), batch, rc.noc_source, rc.noc_noise, rc.noc_dropout)
+        if "noc_map" in batch and "mask" in batch:  # NOC quality at the lidar cells (logged; the curve's x axis)
+            out["refine_noc_l1"] = torch.stack(noc_l1(noc.detach(), batch))
+            out["head_noc_l1"] = torch.stack(noc_l1(out["noc"].detach(), batch))
+        ref = self.refiner(out["features"], noc, batch["P2"].float(), props, image=batch["image"], noc_weight=noc_weight)
         out["refine_depth"] = ref["depth"]
         out["refine_log_sigma"] = ref["log_sigma"]
         out["refine_prior_depth"] = props.depth.detach()
@@ -197,6 +210,10 @@ class MonoJSG(CenterNet3D):
                 terms["refine_abs_err_m"] = ((depth - target).abs() * v).sum() / num
                 terms["refine_prior_abs_err_m"] = ((outputs["refine_prior_depth"] - target).abs() * v).sum() / num
             terms["refine_positives"] = v.sum()
+            if "refine_noc_l1" in outputs:  # mean |NOC − lidar| of the cost volume's map and of the head's
+                for key in ("refine_noc_l1", "head_noc_l1"):
+                    s, c = outputs[key]
+                    terms[key] = s / c.clamp(min=1.0)
         return total, terms
 
     # ------------------------------------------------------------------ inference

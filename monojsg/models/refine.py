@@ -72,6 +72,11 @@ class MirrorConv(nn.Module):
         return fn(x, self.weight(), c.bias, c.stride, c.padding, c.dilation, c.groups)
 
 
+def _full(x: Tensor) -> Tensor:
+    """Half-precision tensors (autocast outputs) to float32; float32 / float64 unchanged."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
 def _norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(8, channels), channels)
 
@@ -229,7 +234,7 @@ class DepthRefiner(nn.Module):
         out: dict[str, Tensor] = {"step": step, "z_cand": z_cand}
         if cfg.constraint != "none":
             with torch.autocast(dev, enabled=False):
-                out["energy"] = self._constraint_energy(features.float(), noc_map.float(), P2.float(), proposals, z_cand,
+                out["energy"] = self._constraint_energy(_full(features), _full(noc_map), _full(P2), proposals, z_cand,
                                                         noc_weight)  # fmt: skip
             out["depth"] = argmin_depth(out["energy"], z_cand)
             out["log_sigma"] = torch.log(proposals.sigma.clamp(min=1e-3))
@@ -250,7 +255,7 @@ class DepthRefiner(nn.Module):
         for start in range(0, n, chunk):
             sub = proposals[start : start + chunk]
             with torch.autocast(dev, enabled=False):
-                geo = self.geometry(noc_map.float(), P2.float(), sub, z_cand[start : start + chunk], per_image)
+                geo = self.geometry(_full(noc_map), _full(P2), sub, z_cand[start : start + chunk], per_image)
             fps, fqs = [], []
             for fmap, stride in maps:
                 fp, fq = self.sample_features(fmap, stride, sub, geo, per_image)
@@ -262,13 +267,13 @@ class DepthRefiner(nn.Module):
             logits, log_scale = self.net(volume)
             logits_all.append(logits)
             scale_all.append(log_scale)
-        logits = torch.cat(logits_all).float()
+        logits = _full(torch.cat(logits_all))
         prob = logits.softmax(dim=1)
         offsets = candidate_offsets(cfg.num_candidates, step)
         delta = (step[:, None] * prob * offsets[None]).sum(dim=1)  # Σ_i Δz·σ_i·(i − D/2)
         out["prob"] = prob
         out["depth"] = proposals.depth + delta
-        out["log_sigma"] = torch.log(step.clamp(min=1e-6)) + torch.cat(scale_all).float()
+        out["log_sigma"] = torch.log(step.clamp(min=1e-6)) + _full(torch.cat(scale_all))
         return out
 
     def _constraint_energy(

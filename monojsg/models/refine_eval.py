@@ -78,6 +78,7 @@ class DepthReport:
         self.iou_threshold = float(iou_threshold)
         self._rows: dict[str, list[np.ndarray]] = {k: [] for k in ("prior", "refined", "target", "step", "cls", "iou")}
         self.num_proposals = 0
+        self._noc: dict[str, list[float]] = {}
 
     @torch.no_grad()
     def update(self, outputs: dict[str, Tensor], batch: dict[str, Any]) -> int:
@@ -88,6 +89,12 @@ class DepthReport:
         for key in ("mask", "boxes2d", "depth", "cls_ids"):
             if key not in batch:
                 raise KeyError(f"DepthReport needs a batch with ground truth ({key!r} missing)")
+        for key in ("refine_noc_l1", "head_noc_l1"):  # NOC quality at the lidar cells (sum, count)
+            if key in outputs:
+                s, c = (float(v) for v in outputs[key])
+                acc = self._noc.setdefault(key, [0.0, 0.0])
+                acc[0] += s
+                acc[1] += c
         det = outputs["refine_is_detection"].bool()
         self.num_proposals += int(det.sum())
         box = outputs["refine_box2d"][det].float()
@@ -149,6 +156,8 @@ class DepthReport:
             "detection_proposals": self.num_proposals,
             **self._stats(a, np.ones(a["prior"].shape[0], dtype=bool)),
         }
+        for key, (total, count) in self._noc.items():  # refine_noc_l1 (the cost volume's map), head_noc_l1
+            out[key] = total / count if count > 0 else None
         per: dict[str, Any] = {}
         for c in np.unique(a["cls"]).tolist():
             name = self.class_names[c] if 0 <= c < len(self.class_names) else str(c)
@@ -171,6 +180,8 @@ def format_depth_report(s: dict[str, Any]) -> str:
         f"  improved {100 * s['frac_improved']:.1f} %; GT inside the grid {100 * s['frac_target_in_grid']:.1f} %;"
         f" mean Δz {s['mean_step_m']:.3f} m; mean |correction| {s['mean_abs_correction_m']:.3f} m",
     ]
+    if s.get("refine_noc_l1") is not None:
+        lines.append(f"  NOC L1 at the lidar cells: cost volume {s['refine_noc_l1']:.3f}, NOC head {s['head_noc_l1']:.3f}")
     for name, c in s.get("per_class", {}).items():
         if c.get("matched"):
             lines.append(
