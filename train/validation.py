@@ -91,3 +91,43 @@ def run_validation(trainer, loader) -> dict[str, Any]:
         (out_dir.parent / "report.txt").write_text(report)
         (out_dir.parent / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+@torch.no_grad()
+def evaluate_refinement(
+    model,
+    loader,
+    device: torch.device,
+    classes,
+    gt: dict[str, KittiObjects] | None = None,
+    iou_threshold: float = 0.5,
+    max_frames: int | None = None,
+) -> dict[str, Any]:
+    """A stage-2 model on a labelled loader: the depth report and KITTI AP, refined and unrefined.
+
+    One forward per batch gives both: ``model.predict(..., refine=False)`` is the detector alone on
+    the same outputs. Returns ``{"depth": DepthReport.summary(), "ap_refined": {...}, "ap_unrefined":
+    {...}, "frames": n}`` (AP|R40 scalars in percent, as :func:`evaluate`; empty without ``gt``).
+    """
+    from monojsg.models.refine_eval import DepthReport
+
+    from .trainer import move_to
+
+    model.eval()
+    report = DepthReport(model.cfg.refine.num_candidates, model.cfg.classes, iou_threshold)
+    refined: dict[str, KittiObjects] = {}
+    plain: dict[str, KittiObjects] = {}
+    for batch in loader:
+        batch = move_to(batch, device)
+        outputs = model(batch)
+        report.update(outputs, batch)
+        for fid, a, b in zip(batch["frame_id"], model.predict(batch, outputs), model.predict(batch, outputs, refine=False)):
+            refined[str(fid)], plain[str(fid)] = a, b
+        if max_frames is not None and len(refined) >= max_frames:
+            break
+    out: dict[str, Any] = {"frames": len(refined), "depth": report.summary(), "ap_refined": {}, "ap_unrefined": {}}
+    if gt:
+        gt = {k: v for k, v in gt.items() if k in refined}
+        out["ap_refined"], _ = evaluate(gt, refined, classes)
+        out["ap_unrefined"], _ = evaluate(gt, plain, classes)
+    return out

@@ -35,6 +35,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("viz", "noc"): "monojsg.cli.viz_noc",
     ("viz", "energy"): "monojsg.cli.viz_energy",
     ("diagnose", "refine"): "monojsg.cli.diagnose_refine",
+    ("diagnose", "refine-curve"): "monojsg.cli.diagnose_refine_curve",
     ("bench", "preprocess"): "monojsg.cli.bench_preprocess",
     ("bench", "synth"): "monojsg.cli.bench_synth",
     ("bench", "loader"): "monojsg.cli.bench_loader",
