@@ -264,3 +264,11 @@ def test_bench_train_reports_throughput_and_data_wait(tmp_path, capsys):
     (row,) = json.loads(out.read_text())
     assert row["iters"] == 2 and row["iterations_per_s"] > 0 and row["samples_per_s"] == pytest.approx(row["iterations_per_s"])
     assert 0.0 <= row["data_wait_share"] < 1.0 and row["peak_rss_mb"] > 0 and row["amp_dtype"] == "float32"
+
+
+def test_time_budget_stops_the_run_and_checkpoints(tmp_path):
+    cfg = tiny_cfg("train.max_iters=50", "train.ckpt_every=0", "train.time_budget_s=0.001")
+    loader = FakeBatchLoader(num_batches=5, batch_size=1, height=32, width=64, objects_per_image=2)
+    summary = Trainer(cfg, tmp_path, train_loader=loader).fit()
+    assert summary["stopped_by_time_budget"] and summary["iterations"] == 1
+    assert load_checkpoint(tmp_path / "last.pt")["iteration"] == 1

@@ -66,6 +66,9 @@ class TrainLoopConfig:
     """Length, logging, checkpoints and validation of a run (iterations count optimizer steps)."""
 
     max_iters: int = 1000
+    #: stop after this many seconds of training even before ``max_iters`` (a fixed-time budget, e.g.
+    #: ``scripts/device_run.sh``); the run then checkpoints and validates as at the end. None: no limit.
+    time_budget_s: float | None = None
     log_every: int = 20
     ckpt_every: int = 500
     keep_checkpoints: int = 3  # periodic checkpoints kept besides last.pt

@@ -204,6 +204,7 @@ class Trainer:
         self._loader_restored = False
         self._last_val_iter = -1
         self.skipped_steps = 0  # non-finite losses (steps skipped on every rank)
+        self.stopped_by_time_budget = False
         #: per iteration: (seconds waiting for the batch, seconds of the step, images over all ranks)
         self.step_times: list[tuple[float, float, int]] = []
 
@@ -337,6 +338,18 @@ class Trainer:
         self._print(f"resumed from {path} at iteration {self.iteration} (epoch {self.epoch})")
 
     # ------------------------------------------------------------------ loop
+    def _out_of_time(self, t_start: float) -> bool:
+        """``train.time_budget_s`` spent (on any rank: the ranks stop at the same iteration)."""
+        budget = self.cfg.train.time_budget_s
+        if not budget:
+            return False
+        flag = torch.tensor([float(time.perf_counter() - t_start > budget)], device=self.device)
+        if self.dist.enabled:
+            import torch.distributed as dist
+
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item() > 0)
+
     def _all_finite(self, total: torch.Tensor) -> bool:
         """Whether the loss is finite on **every** rank (one all-reduce under DDP).
 
@@ -366,7 +379,7 @@ class Trainer:
         nonfinite = 0
         stalled_epochs = 0
         try:
-            while self.iteration < tc.max_iters:
+            while self.iteration < tc.max_iters and not self.stopped_by_time_budget:
                 if hasattr(self.train_loader, "set_epoch") and not self._loader_restored:
                     self.train_loader.set_epoch(self.epoch)
                 self._loader_restored = False
@@ -430,6 +443,9 @@ class Trainer:
                         val_metrics = self.validate()
                     if self.iteration >= tc.max_iters:
                         break
+                    if self._out_of_time(t_start):
+                        self.stopped_by_time_budget = True
+                        break
                     t_ready = time.perf_counter()
                 else:
                     self.epoch += 1
@@ -449,7 +465,7 @@ class Trainer:
                 bar.close()
             self._close_logs()
         summary = {"iterations": self.iteration, "epochs": self.epoch, "final": last_record, "val": val_metrics,
-                   "skipped_steps": self.skipped_steps,
+                   "skipped_steps": self.skipped_steps, "stopped_by_time_budget": self.stopped_by_time_budget,
                    "seconds": time.perf_counter() - t_start, "work_dir": str(self.work_dir)}  # fmt: skip
         if self.dist.is_main:
             (self.work_dir / "summary.json").write_text(json.dumps(summary, indent=2))
