@@ -25,8 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", metavar="CONFIG", help="stage-2 config (e.g. monojsg/configs/synth_refine.yaml) or packaged name")
     p.add_argument("--init-from", default=None, help="the fixed stage-1 checkpoint (default: the config's model.init_from)")
     p.add_argument("--out-dir", required=True, help="output folder (resumable)")
-    p.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.4],
-                   help="Gaussian sigma on each lidar NOC component, one point each")
+    p.add_argument("--noise", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2, 0.4],
+                   help="Gaussian sigma on each lidar NOC component, one point each (none: only the predicted point)")
     p.add_argument("--dropout", type=float, default=0.0, help="share of NOC cells replaced by uniform values (all points)")
     p.add_argument("--no-predicted", action="store_true", help="skip the point with the NOC head's own prediction")
     p.add_argument("--iters", type=int, default=300, help="stage-2 iterations per point")
@@ -149,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
             return 2
     if not Path(init).is_file():
         print(f"error: --init-from {init}: not found", file=sys.stderr)
+        return 2
+    if not _points(args):
+        print("error: no point to run (--noise is empty and --no-predicted given)", file=sys.stderr)
         return 2
     rows: list[dict] = []
     gt = None

@@ -43,7 +43,7 @@ OUTPUT_NAMES: tuple[str, ...] = ("score", "heat_score", "cls", "indices", "box2d
                                  "rotation_y", "location", "depth", "prior_depth")  # fmt: skip
 #: Inputs of the exported graph.
 INPUT_NAMES: tuple[str, ...] = ("image", "P2")
-#: ONNX opset: ``grid_sample`` needs ≥ 16; 17 is the newest that every onnxruntime ≥ 1.14 runs.
+#: ONNX opset of the export (``grid_sample`` needs ≥ 16; tested with onnxruntime 1.32).
 DEFAULT_OPSET = 17
 
 
