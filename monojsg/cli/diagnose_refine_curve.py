@@ -77,7 +77,7 @@ def _plot(rows: list[dict], path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     lidar = sorted((r for r in rows if r["noc_source"] == "lidar" and r["noc_l1"] is not None), key=lambda r: r["noc_l1"])
     pred = [r for r in rows if r["noc_source"] == "predicted" and r["noc_l1"] is not None]
 
@@ -88,8 +88,8 @@ def _plot(rows: list[dict], path) -> None:
         a, b = r["car_3d_mod_r40_iou05_refined"], r["car_3d_mod_r40_iou05_unrefined"]
         return a - b if a is not None and b is not None else float("nan")
 
-    for a, f, lab in ((ax[0], gain, "median |Δz| reduction by the refinement (%)"),
-                      (ax[1], ap_gain, "Car 3D AP|R40@0.5 moderate: refined − unrefined")):  # fmt: skip
+    for a, f, lab in ((ax[0], gain, "median |Δz| reduction (%)"),
+                      (ax[1], ap_gain, "Car 3D AP|R40@0.5 mod.: refined − unrefined")):  # fmt: skip
         if lidar:
             a.plot([r["noc_l1"] for r in lidar], [f(r) for r in lidar], "o-", label="lidar NOC + noise σ")
             for r in lidar:
@@ -100,7 +100,7 @@ def _plot(rows: list[dict], path) -> None:
         if head is not None:
             a.axvline(head, color="C3", ls="--", lw=1, label=f"trained NOC head: L1 {head:.3f}")
         a.axhline(0, color="k", lw=0.5)
-        a.set_xlabel("NOC L1 of the cost volume's map at the lidar cells (per component)")
+        a.set_xlabel("NOC L1 of the cost volume's map (lidar cells)")
         a.set_ylabel(lab)
         a.grid(alpha=0.3)
     ax[0].legend(fontsize=8)
