@@ -3,7 +3,7 @@
 The trainer only calls ``model(batch)``, ``model.loss(outputs, batch)`` and
 ``model.predict(batch, outputs)``, so stage 2 (``model.refine.enabled``) needs no change here.
 
-Per iteration: forward (AMP on CUDA), loss, backward, gradient clipping, AdamW step, LR schedule
+Per iteration: forward (autocast per ``train.amp``: bf16 on CUDA by default), loss, backward, gradient clipping, AdamW step, LR schedule
 step. Every ``log_every`` iterations a JSONL record (``log.jsonl``) and TensorBoard scalars
 (``tb/``) with every loss term, the LR and samples/s; a tqdm bar shows the loss. Checkpoints
 (``last.pt`` and ``iter_XXXXXXX.pt``) hold model, optimizer, scheduler, scaler, epoch, iteration,
@@ -87,10 +87,48 @@ def seed_everything(seed: int, deterministic: bool = True) -> None:
         torch.backends.cudnn.benchmark = False
 
 
-def move_to(batch: dict, device: torch.device) -> dict:
-    if device.type == "cpu":
-        return batch
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+#: ``train.amp`` values → autocast dtype (``None``: full precision).
+AMP_MODES = ("auto", "bf16", "fp16", "off")
+
+
+def resolve_amp(mode: bool | str, device: torch.device) -> torch.dtype | None:
+    """``train.amp`` → the autocast dtype on ``device``: ``auto`` is bf16 on CUDA (fp16 where the GPU
+    has no bf16) and off on CPU; ``bf16`` / ``fp16`` are honoured on CPU too; ``true`` / ``false`` are
+    ``auto`` / ``off``.
+
+    Raises:
+        ValueError naming ``train.amp`` for anything else.
+    """
+    if isinstance(mode, bool):
+        mode = "auto" if mode else "off"
+    mode = str(mode).lower()
+    if mode not in AMP_MODES:
+        raise ValueError(f"train.amp must be one of {AMP_MODES} (or true/false), got {mode!r}")
+    if mode == "off" or (mode == "auto" and device.type != "cuda"):
+        return None
+    if mode == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.bfloat16 if mode == "bf16" else torch.float16
+
+
+def resolve_channels_last(mode: bool | str, device: torch.device) -> bool:
+    """``train.channels_last``: ``auto`` (CUDA only), ``on`` / ``true``, ``off`` / ``false``."""
+    if isinstance(mode, bool):
+        return mode
+    mode = str(mode).lower()
+    if mode not in ("auto", "on", "off"):
+        raise ValueError(f"train.channels_last must be auto, on or off, got {mode!r}")
+    return mode == "on" or (mode == "auto" and device.type == "cuda")
+
+
+def move_to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
+    """The batch's tensors on ``device``: non-blocking copies (the shard loader pins its batches on
+    CUDA), the image in channels-last layout when asked."""
+    if device.type != "cpu":
+        batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    if channels_last and torch.is_tensor(batch.get("image")) and batch["image"].dim() == 4:
+        batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
+    return batch
 
 
 def build_initialised_model(cfg: ExperimentConfig, log=print) -> nn.Module:
@@ -165,6 +203,10 @@ class Trainer:
         self._log_file = None
         self._loader_restored = False
         self._last_val_iter = -1
+        self.skipped_steps = 0  # non-finite losses (steps skipped on every rank)
+        self.stopped_by_time_budget = False
+        #: per iteration: (seconds waiting for the batch, seconds of the step, images over all ranks)
+        self.step_times: list[tuple[float, float, int]] = []
 
     # ------------------------------------------------------------------ setup
     def _print(self, msg: str) -> None:
@@ -182,7 +224,19 @@ class Trainer:
             from .data import build_loader
 
             self.val_loader = build_loader(cfg, "val", self.dist)
+        tc = cfg.train
+        self.amp_dtype = resolve_amp(tc.amp, self.device)
+        self.channels_last = resolve_channels_last(tc.channels_last, self.device)
+        if self.device.type == "cuda":
+            # cudnn autotuning picks the fastest kernels per input shape; determinism needs it off
+            torch.backends.cudnn.benchmark = bool(tc.cudnn_benchmark and not tc.deterministic)
         self.model = build_initialised_model(cfg, self._print).to(self.device)
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)  # 4-D weights only
+        if tc.compile:
+            # in place: the module keeps its parameter names (checkpoints stay loadable without it)
+            for part in ("backbone", "heads"):
+                getattr(self.model, part).compile(mode=tc.compile_mode)
         self.net: nn.Module = self.model
         if self.dist.enabled:
             self.net = nn.parallel.DistributedDataParallel(
@@ -199,8 +253,9 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay,
                                            fused=True)  # fused kernel: ~2.5× faster than the default on CPU too
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, WarmupSchedule(oc, cfg.train.max_iters))
-        self.use_amp = bool(cfg.train.amp and self.device.type == "cuda")
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self.use_amp = self.amp_dtype is not None
+        # a loss scaler only for fp16 (bf16 has float32's exponent range)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype == torch.float16)
         if self.dist.is_main:
             self.work_dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.work_dir / "config.yaml")
@@ -281,6 +336,29 @@ class Trainer:
         self._print(f"resumed from {path} at iteration {self.iteration} (epoch {self.epoch})")
 
     # ------------------------------------------------------------------ loop
+    def _out_of_time(self, t_start: float) -> bool:
+        """``train.time_budget_s`` spent (on any rank: the ranks stop at the same iteration)."""
+        budget = self.cfg.train.time_budget_s
+        if not budget:
+            return False
+        flag = torch.tensor([float(time.perf_counter() - t_start > budget)], device=self.device)
+        if self.dist.enabled:
+            import torch.distributed as dist
+
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item() > 0)
+
+    def _all_finite(self, total: torch.Tensor) -> bool:
+        """Whether the loss is finite on **every** rank (one all-reduce under DDP).
+
+        The skip decision must be the same on all ranks: a rank that skips its backward while another
+        runs it would leave DDP's gradient all-reduce unmatched (a hang or diverged weights).
+        """
+        flag = torch.isfinite(total.detach()).float().reshape(1)
+        if self.dist.enabled:
+            flag = distr.all_reduce_mean(flag)  # 1.0 exactly iff every rank is finite
+        return bool(flag.item() == 1.0)
+
     def fit(self, resume: str | Path | None = None) -> dict[str, Any]:
         """Train to ``train.max_iters``; returns a summary (final losses, validation metrics, time)."""
         self._setup()
@@ -299,20 +377,22 @@ class Trainer:
         nonfinite = 0
         stalled_epochs = 0
         try:
-            while self.iteration < tc.max_iters:
+            while self.iteration < tc.max_iters and not self.stopped_by_time_budget:
                 if hasattr(self.train_loader, "set_epoch") and not self._loader_restored:
                     self.train_loader.set_epoch(self.epoch)
                 self._loader_restored = False
                 got_batch = False
+                t_ready = time.perf_counter()
                 for batch in self.train_loader:
                     got_batch = True
                     t0 = time.perf_counter()
-                    batch = move_to(batch, self.device)
+                    data_wait = t0 - t_ready  # time spent waiting for this batch
+                    batch = move_to(batch, self.device, self.channels_last)
                     set_train_mode(self.model, self.cfg.model)
-                    with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp):
+                    with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.use_amp):
                         outputs = self.net(batch)
                     total, terms = self.model.loss(outputs, batch)
-                    finite = bool(torch.isfinite(total))
+                    finite = self._all_finite(total)
                     self.optimizer.zero_grad(set_to_none=True)
                     if finite:
                         nonfinite = 0
@@ -327,8 +407,10 @@ class Trainer:
                         self.scaler.update()
                     else:
                         nonfinite += 1
+                        self.skipped_steps += 1
                         grad_norm = float("nan")
-                        warnings.warn(f"non-finite loss at iteration {self.iteration}; step skipped", stacklevel=1)
+                        warnings.warn(f"non-finite loss at iteration {self.iteration} (on at least one rank); "
+                                      "step skipped on every rank", stacklevel=1)  # fmt: skip
                         if nonfinite > MAX_NONFINITE_STEPS:
                             raise FloatingPointError(f"{nonfinite} consecutive non-finite losses; stopping")
                     lr = self.optimizer.param_groups[0]["lr"]
@@ -336,6 +418,7 @@ class Trainer:
                     self.iteration += 1
                     dt = time.perf_counter() - t0
                     n_img = int(batch["image"].shape[0]) * self.dist.world_size
+                    self.step_times.append((data_wait, dt, n_img))
                     if self.iteration % tc.log_every == 0 or self.iteration == tc.max_iters:
                         names = list(terms)
                         vals = distr.all_reduce_mean(
@@ -344,6 +427,7 @@ class Trainer:
                         last_record = {"iter": self.iteration, "epoch": self.epoch, "lr": lr, "loss": vals[0],
                                        **{f"loss/{k}": v for k, v in zip(names, vals[1:])},
                                        "grad_norm": grad_norm, "samples_per_s": n_img / max(dt, 1e-9),
+                                       "data_wait_s": data_wait,
                                        "time": time.perf_counter() - t_start}  # fmt: skip
                         self._write_record(last_record)
                         for cb in self.callbacks:
@@ -357,6 +441,10 @@ class Trainer:
                         val_metrics = self.validate()
                     if self.iteration >= tc.max_iters:
                         break
+                    if self._out_of_time(t_start):
+                        self.stopped_by_time_budget = True
+                        break
+                    t_ready = time.perf_counter()
                 else:
                     self.epoch += 1
                     stalled_epochs = 0 if got_batch else stalled_epochs + 1
@@ -375,6 +463,7 @@ class Trainer:
                 bar.close()
             self._close_logs()
         summary = {"iterations": self.iteration, "epochs": self.epoch, "final": last_record, "val": val_metrics,
+                   "skipped_steps": self.skipped_steps, "stopped_by_time_budget": self.stopped_by_time_budget,
                    "seconds": time.perf_counter() - t_start, "work_dir": str(self.work_dir)}  # fmt: skip
         if self.dist.is_main:
             (self.work_dir / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -25,6 +25,7 @@ from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
 from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss
+from .noc_source import NOC_SOURCES, noc_l1, refinement_noc
 from .refine import DepthRefiner
 from .refine_eval import box_iou_2d_torch
 
@@ -35,11 +36,13 @@ REFINE_KEYS = (
 )
 
 
-def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: float = 0.0) -> tuple[Proposals, Tensor]:
+def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: float | None = 0.0) -> tuple[Proposals, Tensor]:
     """The first ``top_k`` decoded detections of each image (score > ``score_threshold``) as :class:`Proposals`.
 
     Args:
         dec: :meth:`CenterNet3D.decode` output (``Tensor[B, k, ...]`` per key, sorted by score).
+        score_threshold: ``None`` keeps all ``top_k`` of every image (image-major, ``min(top_k, k)`` each:
+            the static layout of the ONNX export).
     Returns:
         the proposals (N in all) and their slot ``b·k + j`` in the flattened decode output ``Tensor[N]``.
     """
@@ -47,14 +50,15 @@ def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: flo
     kk = min(top_k, k)
     B = dec["score"].shape[0]
     bidx = torch.arange(B, device=dec["score"].device)[:, None].expand(B, kk)
-    sel = (dec["score"][:, :kk] > score_threshold).reshape(-1)
+    sel = None if score_threshold is None else (dec["score"][:, :kk] > score_threshold).reshape(-1)
 
     def flat(name: str) -> Tensor:
         v = dec[name][:, :kk]
-        return v.reshape(B * kk, *v.shape[2:])[sel]
+        v = v.reshape(B * kk, *v.shape[2:])
+        return v if sel is None else v[sel]
 
     props = Proposals(
-        batch_idx=bidx.reshape(-1)[sel],
+        batch_idx=bidx.reshape(-1) if sel is None else bidx.reshape(-1)[sel],
         box2d=flat("box2d"),
         centre_uv=flat("center_3d"),
         depth=flat("depth"),
@@ -64,8 +68,21 @@ def detection_proposals(dec: dict[str, Tensor], top_k: int, score_threshold: flo
         cls=flat("cls"),
         score=flat("score"),
     )
-    slot = (bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B))[sel]
-    return props, slot
+    slot = bidx.reshape(-1) * k + torch.arange(kk, device=bidx.device).repeat(B)
+    return props, (slot if sel is None else slot[sel])
+
+
+def with_depth(dec: dict[str, Tensor], depth: Tensor, P2: Tensor) -> dict[str, Tensor]:
+    """The decode dict with ``depth [B, k]`` replaced (e.g. by the refined depth).
+
+    The gravity centre is unprojected from the same projected centre, ``rotation_y`` recomputed from
+    the predicted alpha, the bottom centre from the decoded dims; class, dims and 2D box are kept.
+    """
+    B, k = depth.shape
+    P = P2.float().to(depth.device)[:, None].expand(B, k, 3, 4)
+    centre = unproject(dec["center_3d"], depth, P)
+    return {**dec, "depth": depth, "rotation_y": alpha_to_ry(dec["alpha"], centre[..., 0], centre[..., 2]),
+            "location": bottom_centre(centre, dec["dims"])}  # fmt: skip
 
 
 class MonoJSG(CenterNet3D):
@@ -73,6 +90,11 @@ class MonoJSG(CenterNet3D):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__(cfg)
+        rc = cfg.refine
+        if rc.noc_source not in NOC_SOURCES:
+            raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {rc.noc_source!r}")
+        if rc.noc_noise < 0 or not 0 <= rc.noc_dropout <= 1:
+            raise ValueError(f"model.refine.noc_noise must be >= 0 and noc_dropout in [0, 1] (got {rc.noc_noise}, {rc.noc_dropout})")
         self.refiner = DepthRefiner(cfg.refine, self.feature_channels, feature_stride=cfg.down_ratio, noc_stride=cfg.down_ratio)
 
     # ------------------------------------------------------------------ proposals
@@ -142,7 +164,14 @@ class MonoJSG(CenterNet3D):
         if self.training and self.cfg.refine.gt_jitter and "mask" in batch:
             props = Proposals.cat([props, self._gt_proposals(out, batch)])
         noc_weight = None
-        ref = self.refiner(out["features"], out["noc"], batch["P2"].float(), props, image=batch["image"], noc_weight=noc_weight)
+        rc = self.cfg.refine
+        noc = out["noc"]
+        if rc.noc_source != "predicted" or rc.noc_noise > 0 or rc.noc_dropout > 0:  # the diagnostic settings
+            noc = refinement_noc(noc.detach(), batch, rc.noc_source, rc.noc_noise, rc.noc_dropout)
+        if "noc_map" in batch and "mask" in batch:  # NOC quality at the lidar cells (logged; the curve's x axis)
+            out["refine_noc_l1"] = torch.stack(noc_l1(noc.detach(), batch))
+            out["head_noc_l1"] = torch.stack(noc_l1(out["noc"].detach(), batch))
+        ref = self.refiner(out["features"], noc, batch["P2"].float(), props, image=batch["image"], noc_weight=noc_weight)
         out["refine_depth"] = ref["depth"]
         out["refine_log_sigma"] = ref["log_sigma"]
         out["refine_prior_depth"] = props.depth.detach()
@@ -181,6 +210,10 @@ class MonoJSG(CenterNet3D):
                 terms["refine_abs_err_m"] = ((depth - target).abs() * v).sum() / num
                 terms["refine_prior_abs_err_m"] = ((outputs["refine_prior_depth"] - target).abs() * v).sum() / num
             terms["refine_positives"] = v.sum()
+            if "refine_noc_l1" in outputs:  # mean |NOC − lidar| of the cost volume's map and of the head's
+                for key in ("refine_noc_l1", "head_noc_l1"):
+                    s, c = outputs[key]
+                    terms[key] = s / c.clamp(min=1.0)
         return total, terms
 
     # ------------------------------------------------------------------ inference
@@ -197,10 +230,5 @@ class MonoJSG(CenterNet3D):
             B = dec["depth"].shape[0]
             depth = dec["depth"].reshape(B * k).clone()
             depth[slots] = outputs["refine_depth"][det].to(depth.dtype)
-            depth = depth.reshape(B, k)
-            P2 = batch["P2"].float().to(depth.device)[:, None].expand(B, k, 3, 4)
-            centre = unproject(dec["center_3d"], depth, P2)
-            dec["depth"] = depth
-            dec["rotation_y"] = alpha_to_ry(dec["alpha"], centre[..., 0], centre[..., 2])
-            dec["location"] = bottom_centre(centre, dec["dims"])
+            dec = with_depth(dec, depth.reshape(B, k), batch["P2"])
         return proposals_to_kitti(dec, batch, self.cfg.classes, self.cfg.decode.score_threshold)
