@@ -52,8 +52,8 @@ COMMANDS: dict[tuple[str, str | None], str] = {
 #: ``--storage-options`` (credentials / endpoint for ``s3://``, ``gs://`` URIs; see monojsg.storage).
 STORAGE_COMMANDS = frozenset({
     ("preprocess", "kitti"), ("preprocess", "waymo"), ("train", None), ("infer", None), ("eval", "waymo"),
-    ("viz", "noc"), ("viz", "energy"), ("diagnose", "refine"), ("report", None),
-    ("bench", "preprocess"), ("bench", "loader"), ("bench", "preprocess-waymo"),
+    ("viz", "noc"), ("viz", "energy"), ("diagnose", "refine"), ("diagnose", "refine-curve"), ("report", None),
+    ("bench", "preprocess"), ("bench", "loader"), ("bench", "preprocess-waymo"), ("bench", "report"), ("bench", "train"),
 })
 
 STORAGE_OPTIONS_HELP = (
