@@ -31,7 +31,10 @@ class DataConfig:
     """Where the shards are and how batches are made (the loader's own options go in ``loader``).
 
     ``loader`` holds ``monojsg.datasets`` ``LoaderConfig`` fields (``input_size: [H, W]``,
-    ``max_objects``, ``flip_prob``, ``noc_stride``, ...); they are validated by the loader itself.
+    ``max_objects``, ``flip_prob``, ``noc_stride``, ...) and the stream's ``StreamConfig`` fields
+    (``shuffle_row_groups``, ``shuffle_buffer``, ``read_ahead``, ``cache_dir``, ``cache_bytes``,
+    ``storage_options``, ``persistent_workers``, ``normalize_on_device``; docs/loader.md); they
+    are validated by the loader itself. ``train_shards`` / ``val_shards`` may be object-store URIs.
     """
 
     train_shards: str | None = None
