@@ -25,6 +25,15 @@ from typing import Any
 #: Dummy credentials moto accepts (any value works; these are the ones its docs use).
 TEST_CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
 
+#: Client settings for the test server only. Current AWS SDKs (the one inside pyarrow included) add a
+#: CRC checksum to every upload by default (``aws-chunked`` bodies with a trailing checksum), which
+#: moto decodes and verifies in Python: that about doubles its CPU per uploaded byte (the "S3 server
+#: CPU s" column of ``monojsg bench preprocess --local-s3``), CPU it takes from the job it serves on
+#: a small machine.
+#: ``WHEN_REQUIRED`` is the SDKs' documented switch back to checksums only where an API requires
+#: them. Real buckets keep the SDK defaults: nothing in monojsg sets this outside this test server.
+TEST_CLIENT_SETTINGS = {"AWS_REQUEST_CHECKSUM_CALCULATION": "WHEN_REQUIRED", "AWS_RESPONSE_CHECKSUM_VALIDATION": "WHEN_REQUIRED"}
+
 
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -92,7 +101,7 @@ class LocalS3Server:
 
     def env(self) -> dict[str, str]:
         """Environment variables that point pyarrow (and monojsg subprocesses) at this server."""
-        return {**TEST_CREDENTIALS, "AWS_ENDPOINT_URL": self.endpoint}
+        return {**TEST_CREDENTIALS, **TEST_CLIENT_SETTINGS, "AWS_ENDPOINT_URL": self.endpoint}
 
     def storage_options(self) -> dict[str, Any]:
         """The same as explicit ``storage_options`` (``--storage-options`` JSON)."""
