@@ -165,3 +165,12 @@ def prune_checkpoints(work_dir: Path, keep: int) -> None:
     files = sorted(work_dir.glob("iter_*.pt"))
     for f in files[: max(0, len(files) - keep)]:
         f.unlink(missing_ok=True)
+
+
+def open_checkpoint(path: str | Path, overrides: list[str] | None = None) -> tuple[dict[str, Any], Any]:
+    """``(checkpoint, config)``: :func:`load_checkpoint` then :func:`checkpoint_config` with ``--set`` overrides.
+
+    What ``infer``, ``export`` and ``diagnose refine`` start from; raises :class:`CheckpointError`.
+    """
+    ckpt = load_checkpoint(path)
+    return ckpt, checkpoint_config(ckpt, str(path), overrides)

@@ -54,13 +54,12 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.models.monojsg_model import detection_proposals
     from monojsg.models.refine_ceiling import CeilingReport, format_ceiling
     from monojsg.schema import ShardError
-    from monojsg.train.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_model_weights
+    from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     try:
-        ckpt = load_checkpoint(args.checkpoint)
-        cfg = checkpoint_config(ckpt, args.checkpoint, args.overrides)
+        ckpt, cfg = open_checkpoint(args.checkpoint, args.overrides)
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -46,11 +46,10 @@ def run(args: argparse.Namespace) -> int:
 
     from monojsg.models import build_model
     from monojsg.models.export import INPUT_NAMES, OUTPUT_NAMES, export_onnx
-    from monojsg.train.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_model_weights
+    from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
     try:
-        ckpt = load_checkpoint(args.checkpoint)
-        cfg = checkpoint_config(ckpt, args.checkpoint, args.overrides)
+        ckpt, cfg = open_checkpoint(args.checkpoint, args.overrides)
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

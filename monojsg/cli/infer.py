@@ -76,15 +76,14 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.geometry import write_kitti_label
     from monojsg.models import build_model
     from monojsg.schema import ShardError
-    from monojsg.train.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_model_weights
+    from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     try:
-        ckpt = load_checkpoint(args.checkpoint)
         # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.
-        cfg = checkpoint_config(ckpt, args.checkpoint, args.overrides)
+        ckpt, cfg = open_checkpoint(args.checkpoint, args.overrides)
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
