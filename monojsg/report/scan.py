@@ -35,12 +35,7 @@ def iter_row_groups(root: str | Path, columns: list[str]) -> Iterator[RowGroup]:
     first = 0
     for entry in man.shards:
         path = storage.join(root, entry.file)
-        try:
-            pf = open_shard(path, expected_bytes=entry.num_bytes)
-        except ShardError as exc:
-            if "not found" in str(exc):
-                raise ShardError(f"{path}: shard file listed in the manifest is missing") from None
-            raise
+        pf = open_shard(path, expected_bytes=entry.num_bytes, listed=True)
         have = [c for c in columns if c in pf.schema_arrow.names]
         for rg in range(pf.metadata.num_row_groups):
             t = pf.read_row_group(rg, columns=have)

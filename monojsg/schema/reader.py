@@ -35,18 +35,21 @@ def open_shard(
     storage_options: dict[str, Any] | None = None,
     check_version: bool = True,
     expected_bytes: int | None = None,
+    listed: bool = False,
 ) -> pq.ParquetFile:
     """Open one shard (local or a URI) for reading, with clear errors naming it.
 
     Checks the schema version, and the file size against ``expected_bytes`` (the manifest's
     ``num_bytes``) when given: a truncated or replaced object is refused before any row is read.
+    ``listed``: the shard comes from a manifest, so a missing file is reported as such.
     """
     uri = os.fspath(path)
     try:
         f = storage.open_input(uri, storage_options)
     except storage.StorageError as exc:
         if exc.errno == 2:
-            raise ShardError(f"{uri}: shard file not found") from None
+            missing = "shard file listed in the manifest is missing" if listed else "shard file not found"
+            raise ShardError(f"{uri}: {missing}") from None
         raise ShardError(f"{uri}: shard cannot be opened ({exc})") from None
     if expected_bytes is not None:
         size = f.size()
@@ -97,12 +100,7 @@ class ShardReader:
         if pf is None:
             entry = self.manifest.shards[si]
             uri = storage.join(self.root, entry.file)
-            try:
-                pf = open_shard(uri, self.storage_options, expected_bytes=entry.num_bytes)
-            except ShardError as exc:
-                if "not found" in str(exc):
-                    raise ShardError(f"{uri}: shard file listed in the manifest is missing") from None
-                raise
+            pf = open_shard(uri, self.storage_options, expected_bytes=entry.num_bytes, listed=True)
             self._files[si] = pf
         return pf
 

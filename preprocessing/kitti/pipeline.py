@@ -99,11 +99,7 @@ def _folder_ids(folder: str) -> list[str]:
 
 
 def _read_split(uri: str) -> list[str]:
-    try:
-        text = storage.read_text(uri)
-    except storage.StorageError as exc:
-        raise DataFormatError(uri, "split file not found" if exc.errno == 2 else f"split file cannot be read ({exc})") from None
-    return parse_split_text(text, uri)
+    return parse_split_text(_read_text_input(uri, "split"), uri)
 
 
 @dataclass(frozen=True)
