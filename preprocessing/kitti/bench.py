@@ -143,12 +143,10 @@ def bench_preprocess(
             stores.append(("uri", out_dir))
         server = None
         if local_s3:
-            from monojsg.testing import LocalS3Server
+            from monojsg.testing import LocalS3Server, patched_env
 
             server = stack.enter_context(LocalS3Server())
-            for k, v in server.env().items():  # the job processes inherit the endpoint and credentials
-                stack.callback(_restore_env, k, os.environ.get(k))
-                os.environ[k] = v
+            stack.enter_context(patched_env(server.env()))  # the job processes inherit the endpoint and credentials
             stores.append(("s3", storage.join(server.create_bucket("monojsg-bench"), "shards")))
         sizes = [frames] if not rss_check_frames else [rss_check_frames, frames]
         for n in sizes:
@@ -198,13 +196,6 @@ def bench_preprocess(
                 })
                 _remove(out)
     return rows
-
-
-def _restore_env(key: str, value: str | None) -> None:
-    if value is None:
-        os.environ.pop(key, None)
-    else:
-        os.environ[key] = value
 
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
