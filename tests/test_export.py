@@ -90,6 +90,8 @@ def test_export_refuses_lidar_noc_bad_sizes_and_missing_files(tmp_path, capsys):
     _, _, ckpt = _checkpoint(tmp_path)
     assert main(["export", str(ckpt), "--onnx", str(tmp_path / "x.onnx"), "--set", "model.refine.noc_source=lidar"]) == 2
     assert "diagnostic" in capsys.readouterr().err
+    assert main(["export", str(ckpt), "--onnx", str(tmp_path / "x.onnx"), "--set", "model.refine.box_source=gt"]) == 2
+    assert "diagnostic" in capsys.readouterr().err
     assert main(["export", str(ckpt), "--onnx", str(tmp_path / "x.onnx"), "--input-size", "60", "128"]) == 2
     assert "multiples of 32" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "missing.pt"), "--onnx", str(tmp_path / "x.onnx")]) == 2

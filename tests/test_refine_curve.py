@@ -59,3 +59,17 @@ def test_refine_curve_smoke_and_resume(shards, tmp_path, capsys):
     assert (out / "points" / names[0] / "last.pt").stat().st_mtime_ns == before
     again = json.loads((out / "curve.json").read_text())
     assert again["points"][1]["median_after_m"] == p3["median_after_m"]
+
+
+def test_refine_curve_points_per_box_source():
+    import argparse
+
+    from monojsg.cli.diagnose_refine_curve import _points
+
+    args = argparse.Namespace(noise=[0.0, 0.1], dropout=0.0, no_predicted=False, box_source=["predicted", "gt"])
+    pts = _points(args)
+    assert [p["name"] for p in pts] == ["lidar_noise0_drop0", "lidar_noise0.1_drop0", "predicted",
+                                        "lidar_noise0_drop0_gtbox", "lidar_noise0.1_drop0_gtbox", "predicted_gtbox"]
+    assert [p["box"] for p in pts] == ["predicted"] * 3 + ["gt"] * 3
+    args.box_source, args.no_predicted = ["gt"], True
+    assert [p["name"] for p in _points(args)] == ["lidar_noise0_drop0_gtbox", "lidar_noise0.1_drop0_gtbox"]

@@ -111,3 +111,14 @@ def test_infer_with_lidar_noc_is_the_diagnostic_setting(shards, tmp_path):
     rep = json.loads((out / "depth_report.json").read_text())
     # the cost volume's NOC equals the lidar targets at the lidar cells; the head's (untrained) does not
     assert rep["noc_source"] == "lidar" and rep["refine_noc_l1"] == 0.0 and rep["head_noc_l1"] > 0.05
+    # the GT-box diagnostic (what the refiner receives: tests/test_box_source.py) is recorded; IoU thresholds 0 so that the untrained detector's proposals all count as matched
+    reps = {}
+    for box in ("predicted", "gt"):
+        o = tmp_path / f"lidar_{box}box"
+        assert main(["infer", str(ckpt), "--shards", str(shards), "--out-dir", str(o), "--no-progress", "--depth-report",
+                     "--match-iou", "0", "--set", "model.refine.iou_threshold=0", "--noc-source", "lidar",
+                     "--box-source", box]) == 0  # fmt: skip
+        reps[box] = json.loads((o / "depth_report.json").read_text())
+        assert reps[box]["box_source"] == box == json.loads((o / "timing.json").read_text())["box_source"]
+    assert reps["gt"]["matched"] == reps["predicted"]["matched"] > 0
+    assert reps["gt"]["median_abs_err_before_m"] == reps["predicted"]["median_abs_err_before_m"]  # the same prior

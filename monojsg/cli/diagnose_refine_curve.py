@@ -6,13 +6,17 @@ import argparse
 
 HELP = "how good must the NOC be? train stage 2 per NOC quality (lidar NOC + noise) and plot the depth gain"
 DESCRIPTION = """\
-DIAGNOSTIC (it uses lidar NOC at test time; docs/refinement.md). For each --noise sigma (and
+DIAGNOSTIC (it uses lidar NOC, and with --box-source gt the labels, at test time;
+docs/refinement.md). For each --noise sigma (and
 --dropout share), train stage 2 of CONFIG on the same fixed stage-1 checkpoint (--init-from; the
 detector frozen, the same iterations and seed) with the cost volume fed the shards' lidar NOC plus
 that noise (model.refine.noc_source=lidar), then evaluate on the val shards with the same NOC
 setting: median |depth error| before / after refinement of the top-K detections matched to a GT
 (2D IoU >= 0.5), and Car AP|R40 refined / unrefined. One more point trains and evaluates with the
-NOC head's own prediction (noc_source=predicted), unless --no-predicted.
+NOC head's own prediction (noc_source=predicted), unless --no-predicted. --box-source gt
+repeats the points with the matched GT's dims, yaw and projected centre placing the NOC
+(model.refine.box_source=gt): the geometric cue made good, to see whether the learned refinement
+uses it (with the detector's box the scale ambiguity caps it; docs/refinement.md).
 
 Writes OUT/points/<name>/ (the stage-2 run, result.json), OUT/curve.json and OUT/curve.png (the
 relative median gain and the Car 3D AP@0.5 gain against the NOC L1 of the cost volume's map at the
@@ -29,6 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Gaussian sigma on each lidar NOC component, one point each (none: only the predicted point)")
     p.add_argument("--dropout", type=float, default=0.0, help="share of NOC cells replaced by uniform values (all points)")
     p.add_argument("--no-predicted", action="store_true", help="skip the point with the NOC head's own prediction")
+    p.add_argument("--box-source", nargs="+", choices=["predicted", "gt"], default=["predicted"],
+                   help="the box geometry that places the NOC, one set of points each: 'predicted' (the "
+                        "detector's dims, yaw, projected centre) and/or 'gt' (the matched GT's: a DIAGNOSTIC "
+                        "that uses labels at test time, model.refine.box_source)")
     p.add_argument("--iters", type=int, default=300, help="stage-2 iterations per point")
     p.add_argument("--seed", type=int, default=0, help="seed of every point (training and the evaluation's noise)")
     p.add_argument("--train-shards", default=None, help="default: the config's data.train_shards")
@@ -40,10 +48,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _points(args) -> list[dict]:
-    pts = [{"name": f"lidar_noise{s:g}_drop{args.dropout:g}", "source": "lidar", "noise": float(s),
-            "dropout": float(args.dropout)} for s in args.noise]  # fmt: skip
-    if not args.no_predicted:
-        pts.append({"name": "predicted", "source": "predicted", "noise": 0.0, "dropout": 0.0})
+    pts = []
+    for box in dict.fromkeys(args.box_source):
+        tag = "" if box == "predicted" else "_gtbox"
+        pts += [{"name": f"lidar_noise{s:g}_drop{args.dropout:g}{tag}", "source": "lidar", "noise": float(s),
+                 "dropout": float(args.dropout), "box": box} for s in args.noise]  # fmt: skip
+        if not args.no_predicted:
+            pts.append({"name": f"predicted{tag}", "source": "predicted", "noise": 0.0, "dropout": 0.0, "box": box})
     return pts
 
 
@@ -62,6 +73,7 @@ def _row(pt: dict, res: dict) -> dict:
     key = "Car_3d_moderate_R40_loose"
     return {
         "name": pt["name"], "noc_source": pt["source"], "noc_noise": pt["noise"], "noc_dropout": pt["dropout"],
+        "box_source": pt.get("box", "predicted"),
         "noc_l1": d.get("refine_noc_l1"), "head_noc_l1": d.get("head_noc_l1"), "matched": d.get("matched"),
         "median_before_m": d.get("median_abs_err_before_m"), "median_after_m": d.get("median_abs_err_after_m"),
         "median_rel_change": d.get("median_rel_change"), "frac_improved": d.get("frac_improved"),
@@ -78,8 +90,7 @@ def _plot(rows: list[dict], path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-    lidar = sorted((r for r in rows if r["noc_source"] == "lidar" and r["noc_l1"] is not None), key=lambda r: r["noc_l1"])
-    pred = [r for r in rows if r["noc_source"] == "predicted" and r["noc_l1"] is not None]
+    boxes = list(dict.fromkeys(r.get("box_source", "predicted") for r in rows))
 
     def gain(r):
         return -100.0 * r["median_rel_change"] if r["median_rel_change"] is not None else float("nan")
@@ -90,15 +101,20 @@ def _plot(rows: list[dict], path) -> None:
 
     for a, f, lab in ((ax[0], gain, "median |Δz| reduction (%)"),
                       (ax[1], ap_gain, "Car 3D AP|R40@0.5 mod.: refined − unrefined")):  # fmt: skip
-        if lidar:
-            a.plot([r["noc_l1"] for r in lidar], [f(r) for r in lidar], "o-", label="lidar NOC + noise σ")
-            for r in lidar:
-                a.annotate(f"σ={r['noc_noise']:g}", (r["noc_l1"], f(r)), textcoords="offset points", xytext=(4, 4), fontsize=8)
-        for r in pred:
-            a.plot([r["noc_l1"]], [f(r)], "s", color="C3", label="NOC head's prediction")
+        for k, box in enumerate(boxes):
+            sub = [r for r in rows if r.get("box_source", "predicted") == box and r["noc_l1"] is not None]
+            lidar = sorted((r for r in sub if r["noc_source"] == "lidar"), key=lambda r: r["noc_l1"])
+            what = "detector's box" if box == "predicted" else "GT box (diagnostic)"
+            if lidar:
+                a.plot([r["noc_l1"] for r in lidar], [f(r) for r in lidar], "o-", color=f"C{2 * k}",
+                       label=f"lidar NOC + noise σ, {what}")  # fmt: skip
+                for r in lidar:
+                    a.annotate(f"σ={r['noc_noise']:g}", (r["noc_l1"], f(r)), textcoords="offset points", xytext=(4, 4), fontsize=8)
+            for r in (r for r in sub if r["noc_source"] == "predicted"):
+                a.plot([r["noc_l1"]], [f(r)], "s", color=f"C{2 * k + 1}", label=f"NOC head's prediction, {what}")
         head = next((r["head_noc_l1"] for r in rows if r["head_noc_l1"] is not None), None)
         if head is not None:
-            a.axvline(head, color="C3", ls="--", lw=1, label=f"trained NOC head: L1 {head:.3f}")
+            a.axvline(head, color="0.4", ls="--", lw=1, label=f"trained NOC head: L1 {head:.3f}")
         a.axhline(0, color="k", lw=0.5)
         a.set_xlabel("NOC L1 of the cost volume's map (lidar cells)")
         a.set_ylabel(lab)
@@ -166,7 +182,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         sets = [*args.overrides, "model.refine.enabled=true", f"model.init_from={init}", "model.freeze_detector=true",
                 f"model.refine.noc_source={pt['source']}", f"model.refine.noc_noise={pt['noise']}",
-                f"model.refine.noc_dropout={pt['dropout']}", f"train.max_iters={args.iters}", f"seed={args.seed}",
+                f"model.refine.noc_dropout={pt['dropout']}", f"model.refine.box_source={pt['box']}",
+                f"train.max_iters={args.iters}", f"seed={args.seed}",
                 f"data.train_shards={train_shards}", "data.val_shards=null", "train.val_every=0",
                 "train.progress=false"]  # fmt: skip
         t0 = time.perf_counter()
@@ -201,16 +218,16 @@ def run(args: argparse.Namespace) -> int:
               f" ({'n/a' if rel is None else f'{100 * rel:+.1f} %'}); {time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
     summary = {"config": str(cfg_path), "init_from": str(init), "iters": args.iters, "seed": args.seed,
                "train_shards": str(train_shards), "val_shards": str(val_shards), "dropout": args.dropout,
-               "diagnostic": "noc_source=lidar uses lidar NOC at test time", "points": rows,
+               "diagnostic": "noc_source=lidar uses lidar NOC and box_source=gt the labels at test time", "points": rows,
                "head_noc_l1": next((r["head_noc_l1"] for r in rows if r["head_noc_l1"] is not None), None)}  # fmt: skip
     _write_json(out / "curve.json", summary)
     _plot(rows, out / "curve.png")
-    print(f"{'point':<26} {'NOC L1':>7} {'median before':>14} {'after':>8} {'change':>8} {'3D AP@0.5 unref':>16} {'refined':>8}")
+    print(f"{'point':<32} {'NOC L1':>7} {'median before':>14} {'after':>8} {'change':>8} {'3D AP@0.5 unref':>16} {'refined':>8}")
     for r in rows:
         def f(v, fmt):
             return format(v, fmt) if v is not None else "n/a"
         rel = None if r["median_rel_change"] is None else 100 * r["median_rel_change"]
-        print(f"{r['name']:<26} {f(r['noc_l1'], '7.3f')} {f(r['median_before_m'], '14.3f')} {f(r['median_after_m'], '8.3f')}"
+        print(f"{r['name']:<32} {f(r['noc_l1'], '7.3f')} {f(r['median_before_m'], '14.3f')} {f(r['median_after_m'], '8.3f')}"
               f" {f(rel, '+7.1f')}% {f(r['car_3d_mod_r40_iou05_unrefined'], '16.2f')} {f(r['car_3d_mod_r40_iou05_refined'], '8.2f')}")  # fmt: skip
     print(f"trained NOC head L1: {summary['head_noc_l1']}; wrote {out / 'curve.json'} and {out / 'curve.png'} "
           f"in {time.perf_counter() - t_all:.0f} s")  # fmt: skip

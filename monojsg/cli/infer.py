@@ -17,8 +17,9 @@ runs the detector alone (same weights; the refinement is not even built), for th
 Override any model option with --set, e.g. `--set model.refine.constraint=dense-geo` (depth by
 constraint, Table 4) or `--set model.refine.top_k=50`.
 
---noc-source lidar / --noc-noise / --noc-dropout are DIAGNOSTICS (docs/refinement.md): they
-control the NOC the cost volume sees, and 'lidar' uses the shards' lidar at test time.
+--noc-source lidar / --noc-noise / --noc-dropout / --box-source gt are DIAGNOSTICS
+(docs/refinement.md): they control the NOC and the box geometry the cost volume sees; 'lidar'
+uses the shards' lidar and 'gt' their labels at test time.
 """
 
 
@@ -49,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="DIAGNOSTIC (model.refine.noc_noise): Gaussian sigma on each NOC component of the cost volume")
     parser.add_argument("--noc-dropout", type=float, default=None,
                         help="DIAGNOSTIC (model.refine.noc_dropout): share of NOC cells replaced by uniform values")
+    parser.add_argument("--box-source", choices=["predicted", "gt"], default=None,
+                        help="DIAGNOSTIC (model.refine.box_source): 'gt' places the cost volume's NOC with the "
+                             "matched GT's dims, yaw and projected centre (proposals with 2D IoU >= "
+                             "model.refine.iou_threshold), i.e. it USES LABELS AT TEST TIME (default: the checkpoint's)")
     parser.add_argument("--seed", type=int, default=0, help="torch seed (the NOC noise / dropout draws)")
 
 
@@ -87,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for key in ("noc_source", "noc_noise", "noc_dropout"):
+    for key in ("noc_source", "noc_noise", "noc_dropout", "box_source"):
         if getattr(args, key) is not None:
             setattr(cfg.model.refine, key, getattr(args, key))
     torch.manual_seed(args.seed)
@@ -179,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
         "noc_source": cfg.model.refine.noc_source if refine else None,
         "noc_noise": cfg.model.refine.noc_noise if refine else None,
         "noc_dropout": cfg.model.refine.noc_dropout if refine else None,
+        "box_source": cfg.model.refine.box_source if refine else None,
         "frames": n_written,
         "objects": n_objects,
         "device": str(device),
@@ -203,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
 
         rep = {"checkpoint": str(args.checkpoint), "shards": str(args.shards), "overrides": list(args.overrides),
                "noc_source": cfg.model.refine.noc_source, "noc_noise": cfg.model.refine.noc_noise,
-               "noc_dropout": cfg.model.refine.noc_dropout,
+               "noc_dropout": cfg.model.refine.noc_dropout, "box_source": cfg.model.refine.box_source,
                "sampling": cfg.model.refine.sampling, "lam": cfg.model.refine.lam,
                "uniform_step": cfg.model.refine.uniform_step, **depth_rep.summary()}
         tmp = out_dir / ".depth_report.json.tmp"

@@ -156,6 +156,10 @@ class RefineConfig:
     noc_noise: float = 0.0
     #: diagnostic: share of the cost volume's NOC cells replaced by a uniform value in [−1, 1]³.
     noc_dropout: float = 0.0
+    #: proposal geometry of the cost volume: ``predicted`` (the detector's dims, yaw, projected
+    #: centre; the method) or ``gt`` — a DIAGNOSTIC that uses labels at test time: the matched GT's
+    #: (2D IoU ≥ ``iou_threshold``) (``monojsg.models.box_source``; ``monojsg diagnose refine-curve``).
+    box_source: str = "predicted"
 
 
 @dataclass

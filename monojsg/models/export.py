@@ -65,6 +65,8 @@ class ExportableMonoJSG(nn.Module):
                 raise ValueError(f"refine.constraint={rc.constraint!r}: only the learned refinement is exported")
             if getattr(rc, "noc_source", "predicted") != "predicted":
                 raise ValueError("refine.noc_source=lidar is a diagnostic (it reads lidar NOC); export uses the predicted NOC")
+            if getattr(rc, "box_source", "predicted") != "predicted":
+                raise ValueError("refine.box_source=gt is a diagnostic (it reads labels); export uses the predicted box")
 
     @property
     def num_detections(self) -> int:

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from monojsg.geometry import KittiObjects, alpha_to_ry, bottom_centre, unproject
 
+from .box_source import BOX_SOURCES, with_gt_box
 from .config import ModelConfig
 from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
@@ -95,6 +96,8 @@ class MonoJSG(CenterNet3D):
             raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {rc.noc_source!r}")
         if rc.noc_noise < 0 or not 0 <= rc.noc_dropout <= 1:
             raise ValueError(f"model.refine.noc_noise must be >= 0 and noc_dropout in [0, 1] (got {rc.noc_noise}, {rc.noc_dropout})")
+        if rc.box_source not in BOX_SOURCES:
+            raise ValueError(f"model.refine.box_source must be one of {BOX_SOURCES}, got {rc.box_source!r}")
         self.refiner = DepthRefiner(cfg.refine, self.feature_channels, feature_stride=cfg.down_ratio, noc_stride=cfg.down_ratio)
 
     # ------------------------------------------------------------------ proposals
@@ -137,13 +140,17 @@ class MonoJSG(CenterNet3D):
             score=torch.ones(n, device=dev),
         )
 
-    def _targets(self, props: Proposals, batch: dict) -> tuple[Tensor, Tensor]:
-        """Depth target (matched GT by best 2D IoU in the same image) and validity (IoU ≥ threshold)."""
+    def _match(self, props: Proposals, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
+        """Each proposal's best-IoU GT in its image: ``(gt slot [N], depth target [N], valid [N])``.
+
+        ``valid`` is best 2D IoU ≥ ``refine.iou_threshold``; the slot indexes the image's GT arrays.
+        """
         n = len(props)
+        slot = torch.zeros(n, dtype=torch.long, device=props.depth.device)
         target = props.depth.new_zeros(n)
         valid = torch.zeros(n, dtype=torch.bool, device=props.depth.device)
         if "boxes2d" not in batch or n == 0:
-            return target, valid
+            return slot, target, valid
         mask = batch["mask"].bool()
         for b in torch.unique(props.batch_idx).tolist():
             sel = (props.batch_idx == b).nonzero(as_tuple=True)[0]
@@ -152,9 +159,10 @@ class MonoJSG(CenterNet3D):
                 continue
             iou = box_iou_2d_torch(props.box2d[sel].detach(), batch["boxes2d"][b, gt].to(props.box2d.dtype))
             best, arg = iou.max(dim=1)
+            slot[sel] = gt[arg]
             target[sel] = batch["depth"][b, gt[arg]].to(target.dtype)
             valid[sel] = best >= self.cfg.refine.iou_threshold
-        return target, valid
+        return slot, target, valid
 
     # ------------------------------------------------------------------ forward / loss
     def forward(self, batch: dict) -> dict[str, Tensor]:
@@ -165,6 +173,11 @@ class MonoJSG(CenterNet3D):
             props = Proposals.cat([props, self._gt_proposals(out, batch)])
         noc_weight = None
         rc = self.cfg.refine
+        matched = self._match(props, batch) if "mask" in batch and "boxes2d" in batch else None
+        if rc.box_source == "gt":  # the diagnostic: the matched GT's dims, yaw and projected centre
+            if matched is None:
+                raise KeyError("model.refine.box_source=gt needs shards with labels (mask, boxes2d missing)")
+            props = with_gt_box(props, batch, matched[0], matched[2])
         noc = out["noc"]
         if rc.noc_source != "predicted" or rc.noc_noise > 0 or rc.noc_dropout > 0:  # the diagnostic settings
             noc = refinement_noc(noc.detach(), batch, rc.noc_source, rc.noc_noise, rc.noc_dropout)
@@ -180,8 +193,8 @@ class MonoJSG(CenterNet3D):
         out["refine_box2d"] = props.box2d.detach()
         out["refine_is_detection"] = torch.arange(len(props), device=props.depth.device) < n_det
         out["refine_slot"] = dec["_refine_slot"]
-        if "mask" in batch and "boxes2d" in batch:
-            target, valid = self._targets(props, batch)
+        if matched is not None:
+            _, target, valid = matched
             out["refine_target"] = target
             out["refine_valid"] = valid
         return out
