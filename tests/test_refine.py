@@ -179,12 +179,13 @@ def _flipped(sc, props):
     return sc["feats"].flip(-1).contiguous(), noc_f, P_f, pf
 
 
-@pytest.mark.parametrize("mode", ["none", "dense-geo", "jsg-constraint", "sparse-geo"])
+@pytest.mark.parametrize("mode,roi_scale", [("none", False), ("none", True), ("dense-geo", False),
+                                            ("jsg-constraint", False), ("sparse-geo", False)])  # fmt: skip
 @pytest.mark.parametrize("features", ["geo+semantic", "all"])
-def test_flip_gives_the_same_refined_depth(mode, features):
+def test_flip_gives_the_same_refined_depth(mode, roi_scale, features):
     sc = _scene()
     z_true = float(sc["centre"][2])
-    cfg = _cfg(constraint=mode, features=features, sampling="adaptive", lam=0.15)
+    cfg = _cfg(constraint=mode, features=features, sampling="adaptive", lam=0.15, roi_scale_input=roi_scale)
     ref = _random_refiner(cfg).eval()
     props = _proposals(sc, z_true - 0.7, sigma=2.0)
     g = torch.Generator().manual_seed(3)
@@ -218,6 +219,21 @@ def test_soft_argmax_is_a_sum_and_reaches_the_grid_ends():
     out = ref(sc["feats"], sc["noc_map"], sc["P"][None], _proposals(sc, 20.0))
     assert hooked["called"]
     assert abs(float(out["depth"][0]) - (20.0 - cfg.uniform_step * cfg.num_candidates / 2)) < 1e-6
+
+
+def test_roi_scale_channels_tell_the_network_the_roi_size():
+    sc = _scene()
+    z_true = float(sc["centre"][2])
+    ref = _random_refiner(_cfg(roi_scale_input=True)).eval()
+    props = _proposals(sc, z_true)
+    seen = []
+    inner = ref.net.forward
+    ref.net.forward = lambda v: (seen.append(v), inner(v))[1]
+    ref(sc["feats"], sc["noc_map"], sc["P"][None], props)
+    w, h = (props.box2d[0, 2:] - props.box2d[0, :2]).tolist()
+    v = seen[0]
+    assert v.shape[1] == ref.net.conv2d[0].conv.in_channels == 2 * (ref.feat_channels + 2) + 2
+    assert torch.allclose(v[0, -2], torch.tensor(w / 4).log().to(v.dtype)) and torch.allclose(v[0, -1], torch.tensor(h / 4).log().to(v.dtype))
 
 
 def test_chunking_gives_the_same_result():

@@ -116,6 +116,12 @@ class RefineConfig:
     features: str = "geo+semantic"
     #: semantic channels C after a 1×1 projection of the 64-channel detector features.
     semantic_channels: int = 16
+    #: two more cost-volume channels, constant per proposal: log of the ROI's width and height in
+    #: feature cells. The geometric features are divided by the ROI size (the paper's normalisation),
+    #: so without them the network cannot tell a 6-cell car from a 40-cell one, and the NOC grid's
+    #: quantisation bias (about a quarter cell at each edge: a relative depth bias ∝ 1 / size in
+    #: cells, docs/refinement.md) is not learnable. Not in the paper.
+    roi_scale_input: bool = False
     #: channels of the 2D / 3D convolutions of the refinement network.
     hidden_channels: int = 32
     num_conv2d: int = 2

@@ -142,6 +142,16 @@ def assemble_cost_volume(feat_p: Tensor | None, feat_phat: Tensor | None, p_n: T
     return torch.cat(parts, dim=1)
 
 
+def roi_scale_channels(box2d: Tensor, stride: int, like: Tensor) -> Tensor:
+    """``log(w / stride), log(h / stride)`` of each ROI broadcast to ``Tensor[N, 2, D, H, W]`` (``like``'s shape).
+
+    Both are unchanged by a horizontal flip (even channels).
+    """
+    wh = (box2d[:, 2:4] - box2d[:, 0:2]).clamp(min=1.0) / float(stride)
+    N, _, D, H, W = like.shape
+    return torch.log(wh).to(like.dtype)[:, :, None, None, None].expand(N, 2, D, H, W)
+
+
 def odd_channels(num_feature_channels: int) -> list[int]:
     """Cost-volume channels that change sign under a horizontal flip (the u components of p and p̂)."""
     c2 = 2 * num_feature_channels

@@ -37,6 +37,7 @@ from .cost_volume import (
     normalise_uv,
     odd_channels,
     project_noc_candidates,
+    roi_scale_channels,
     semantic_energy,
     sparse_box_energy,
 )
@@ -155,7 +156,7 @@ class DepthRefiner(nn.Module):
         if self.use_photo:
             c += 3
         self.feat_channels = c
-        self.net = RefinementNet(2 * (c + 2), cfg, odd_channels(c))
+        self.net = RefinementNet(2 * (c + 2) + (2 if cfg.roi_scale_input else 0), cfg, odd_channels(c))
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -264,6 +265,8 @@ class DepthRefiner(nn.Module):
             feat_p = torch.cat(fps, 1) if fps else None
             feat_q = torch.cat(fqs, 1) if fqs else None
             volume = assemble_cost_volume(feat_p, feat_q, geo["p_n"], geo["phat_n"])
+            if cfg.roi_scale_input:
+                volume = torch.cat([volume, roi_scale_channels(sub.box2d, self.noc_stride, volume)], dim=1)
             logits, log_scale = self.net(volume)
             logits_all.append(logits)
             scale_all.append(log_scale)
