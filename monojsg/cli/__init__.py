@@ -37,6 +37,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("report", None): "monojsg.cli.report",
     ("diagnose", "refine"): "monojsg.cli.diagnose_refine",
     ("diagnose", "refine-curve"): "monojsg.cli.diagnose_refine_curve",
+    ("diagnose", "refine-net"): "monojsg.cli.diagnose_refine_net",
     ("bench", "preprocess"): "monojsg.cli.bench_preprocess",
     ("bench", "synth"): "monojsg.cli.bench_synth",
     ("bench", "loader"): "monojsg.cli.bench_loader",

@@ -40,6 +40,7 @@ from .cost_volume import (
     roi_scale_channels,
     semantic_energy,
     sparse_box_energy,
+    step_residual,
 )
 from .roi import roi_align, roi_bin_centres, sample_points
 
@@ -156,7 +157,9 @@ class DepthRefiner(nn.Module):
         if self.use_photo:
             c += 3
         self.feat_channels = c
-        self.net = RefinementNet(2 * (c + 2) + (2 if cfg.roi_scale_input else 0), cfg, odd_channels(c))
+        extra = (2 if cfg.roi_scale_input else 0) + (2 if cfg.residual_input else 0)
+        odd = odd_channels(c) + ([2 * (c + 2) + (2 if cfg.roi_scale_input else 0)] if cfg.residual_input else [])
+        self.net = RefinementNet(2 * (c + 2) + extra, cfg, odd)
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -267,6 +270,9 @@ class DepthRefiner(nn.Module):
             volume = assemble_cost_volume(feat_p, feat_q, geo["p_n"], geo["phat_n"])
             if cfg.roi_scale_input:
                 volume = torch.cat([volume, roi_scale_channels(sub.box2d, self.noc_stride, volume)], dim=1)
+            if cfg.residual_input:
+                res = step_residual(geo["p_n"], geo["phat_n"], step[start : start + chunk], sub.depth, cfg.num_candidates)
+                volume = torch.cat([volume, res.to(volume.dtype)], dim=1)
             logits, log_scale = self.net(volume)
             logits_all.append(logits)
             scale_all.append(log_scale)

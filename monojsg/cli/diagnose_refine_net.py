@@ -1,0 +1,79 @@
+"""``monojsg diagnose refine-net``: can the refinement network learn depth from a perfect cue?"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "train the refinement network alone on cars with exact NOC: does it read depth from the cue?"
+DESCRIPTION = """\
+Trains the refinement network (no detector) on random one-car images of the synthetic default's
+input size whose NOC map is exact and whose proposals carry the true dims, yaw and projected
+centre, then reports the median |depth error| of held-out proposals before and after refinement
+(monojsg.models.refine_probe). The cue is perfect, so a cost volume the network cannot learn from
+here is a network problem, not a data one. One row per --variant:
+
+  paper     the paper's cost volume [F(p), F(p^), p, p^] (model.refine defaults)
+  residual  plus p^ - p in candidate steps (model.refine.residual_input)
+  scale     plus the ROI's log size in feature cells (model.refine.roi_scale_input)
+  all       residual + scale
+
+Geometric features only (refine.features=geo): the random feature maps carry no signal. About
+half a minute per variant and 100 steps on one CPU thread. Writes --json if given.
+"""
+
+VARIANTS = {
+    "paper": {},
+    "residual": {"residual_input": True},
+    "scale": {"roi_scale_input": True},
+    "all": {"residual_input": True, "roi_scale_input": True},
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--variant", nargs="+", choices=list(VARIANTS), default=["paper", "residual"],
+                   help="cost-volume variants, one row each (default: paper residual)")
+    p.add_argument("--steps", type=int, default=100, help="training steps per variant")
+    p.add_argument("--batch", type=int, default=24, help="proposals per step")
+    p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (the stage-2 configs' 2e-3)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model.refine option for every variant, e.g. --set num_candidates=16 (repeatable)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--json", default=None, help="write the rows here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from dataclasses import fields
+    from pathlib import Path
+
+    import torch
+    import yaml
+
+    from monojsg.models.config import RefineConfig
+    from monojsg.models.refine_probe import learn_perfect_cue
+
+    torch.set_num_threads(max(1, args.threads))
+    names = {f.name for f in fields(RefineConfig)}
+    base: dict = {"features": "geo"}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        key = key.removeprefix("model.refine.")
+        if not sep or key not in names:
+            print(f"error: --set {item}: expected KEY=VALUE with KEY a model.refine option", file=sys.stderr)
+            return 2
+        base[key] = yaml.safe_load(value)
+    rows = []
+    print(f"{'variant':<10} {'median |dz| before':>19} {'after':>8} {'change':>8} {'improved':>9} {'s':>6}")
+    for name in args.variant:
+        kw = {**base, **VARIANTS[name]}
+        if isinstance(kw.get("roi_size"), list):
+            kw["roi_size"] = tuple(kw["roi_size"])
+        r = learn_perfect_cue(RefineConfig(**kw), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+        rows.append({"variant": name, **{k: v for k, v in kw.items()}, **r})
+        print(f"{name:<10} {r['median_abs_err_before_m']:>17.3f} m {r['median_abs_err_after_m']:>6.3f} m"
+              f" {100 * r['median_rel_change']:>+7.1f}% {100 * r['frac_improved']:>8.0f}% {r['seconds']:>6.0f}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
+    return 0
