@@ -179,13 +179,14 @@ def _flipped(sc, props):
     return sc["feats"].flip(-1).contiguous(), noc_f, P_f, pf
 
 
-@pytest.mark.parametrize("mode,roi_scale", [("none", False), ("none", True), ("dense-geo", False),
-                                            ("jsg-constraint", False), ("sparse-geo", False)])  # fmt: skip
+@pytest.mark.parametrize("mode,extra", [("none", {}), ("none", {"roi_scale_input": True}),
+                                        ("none", {"residual_input": True, "roi_scale_input": True}),
+                                        ("dense-geo", {}), ("jsg-constraint", {}), ("sparse-geo", {})])  # fmt: skip
 @pytest.mark.parametrize("features", ["geo+semantic", "all"])
-def test_flip_gives_the_same_refined_depth(mode, roi_scale, features):
+def test_flip_gives_the_same_refined_depth(mode, extra, features):
     sc = _scene()
     z_true = float(sc["centre"][2])
-    cfg = _cfg(constraint=mode, features=features, sampling="adaptive", lam=0.15, roi_scale_input=roi_scale)
+    cfg = _cfg(constraint=mode, features=features, sampling="adaptive", lam=0.15, **extra)
     ref = _random_refiner(cfg).eval()
     props = _proposals(sc, z_true - 0.7, sigma=2.0)
     g = torch.Generator().manual_seed(3)
@@ -254,3 +255,25 @@ def test_bad_config_values_are_reported():
         DepthRefiner(_cfg(features="rgb"))
     with pytest.raises(ValueError, match="refine.constraint"):
         DepthRefiner(_cfg(constraint="lidar"))
+
+
+def test_step_residual_reads_candidate_steps_and_scores_the_true_depth():
+    """Exact NOC: at the true depth every bin's residual is ~0 and its score ~1; k steps off, the
+    ROI's edge reads about ±k steps, and a zero NOC confidence zeroes the score."""
+    from monojsg.models.cost_volume import step_residual
+
+    sc = _scene()
+    z_true = float(sc["centre"][2])
+    cfg = _cfg(features="geo", residual_input=True)
+    ref = DepthRefiner(cfg, feature_channels=8).double()
+    props = _proposals(sc, z_true)  # candidate D/2 is the true depth
+    step, z_cand = ref.candidates(props)
+    geo = ref.geometry(sc["noc_map"], sc["P"][None], props, z_cand)
+    res = step_residual(geo["p_n"], geo["phat_n"], step, props.depth, cfg.num_candidates)  # [1, 3, D, H, W]
+    i0 = cfg.num_candidates // 2
+    assert res[0, :2, i0].abs().max() < 0.05 and res[0, 2, i0].min() > 0.99
+    k = 3
+    edge_u = res[0, 0, i0 + k][:, [0, -1]].abs().mean()  # the ROI's left and right bin columns
+    assert 0.5 * k < float(edge_u) < 1.5 * k and res[0, 2, i0 + k].mean() < res[0, 2, i0].mean()
+    w = torch.zeros(1, *cfg.roi_size, dtype=torch.float64)
+    assert step_residual(geo["p_n"], geo["phat_n"], step, props.depth, cfg.num_candidates, w)[0, 2].abs().max() == 0

@@ -122,8 +122,10 @@ class RefineConfig:
     #: quantisation bias (about a quarter cell at each edge: a relative depth bias ∝ 1 / size in
     #: cells, docs/refinement.md) is not learnable. Not in the paper.
     roi_scale_input: bool = False
-    #: two more cost-volume channels: ``p̂_i − p`` in candidate steps (``cost_volume.step_residual``;
-    #: the paper's raw p, p̂ change by a few thousandths per step). Not in the paper.
+    #: three more cost-volume channels: ``p̂_i − p`` in candidate steps and the alignment score
+    #: ``exp(−‖·‖²/2)`` (times the NOC confidence, e.g. the lidar cells with ``noc_source: lidar``)
+    #: (``cost_volume.step_residual``; the paper's raw p, p̂ change by a few thousandths per step,
+    #: which the network does not learn to read: ``monojsg diagnose refine-net``). Not in the paper.
     residual_input: bool = False
     #: channels of the 2D / 3D convolutions of the refinement network.
     hidden_channels: int = 32

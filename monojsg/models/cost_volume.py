@@ -152,17 +152,24 @@ def roi_scale_channels(box2d: Tensor, stride: int, like: Tensor) -> Tensor:
     return torch.log(wh).to(like.dtype)[:, :, None, None, None].expand(N, 2, D, H, W)
 
 
-def step_residual(p_n: Tensor, phat_n: Tensor, step: Tensor, depth: Tensor, num_candidates: int) -> Tensor:
-    """The geometric residual ``p̂_i − p`` in candidate steps: ``Tensor[N, 2, D, H, W]``.
+def step_residual(p_n: Tensor, phat_n: Tensor, step: Tensor, depth: Tensor, num_candidates: int,
+                  weight: Tensor | None = None) -> Tensor:  # fmt: skip
+    """The geometric residual in candidate steps and its alignment score: ``Tensor[N, 3, D, H, W]``.
 
     A depth change of Δz scales the projection about the centre by about Δz / ẑ, which moves the
-    ROI's edge (``|p_n| = 0.5``) by ``0.5·Δz/ẑ`` normalised units; dividing by that makes a bin at
-    the ROI's edge read about ``i − i*`` (clamped to ±D). The raw ``p̂_i − p`` of the paper's cost
-    volume varies by a few thousandths per step, which a network must first learn to amplify.
+    ROI's edge (``|p_n| = 0.5``) by ``0.5·Δz/ẑ`` normalised units. Dividing ``p̂_i − p`` by that gives
+    ``r``, which reads about ``i − i*`` at the ROI's edge (clamped to ±D). The third channel is the
+    score ``exp(−‖r‖²/2)``, times ``weight [N, H, W]`` (the NOC confidence) when given: 1 where a bin's
+    NOC lands on its own pixel, about 0 where it does not or has no confidence, so a mean over the
+    ROI is a robust energy that NOC outliers do not dominate. The raw ``p̂_i − p`` of the paper's
+    cost volume varies by a few thousandths per step, which a network must first learn to amplify.
     """
     unit = (0.5 * step / depth.clamp(min=1e-3)).clamp(min=1e-6)  # [N]
-    r = (phat_n - p_n[:, None]) / unit.reshape(-1, 1, 1, 1, 1)
-    return r.clamp(-num_candidates, num_candidates).permute(0, 4, 1, 2, 3)
+    r = ((phat_n - p_n[:, None]) / unit.reshape(-1, 1, 1, 1, 1)).clamp(-num_candidates, num_candidates)
+    score = torch.exp(-0.5 * (r * r).sum(-1, keepdim=True))  # [N, D, H, W, 1]
+    if weight is not None:
+        score = score * weight[:, None, :, :, None]
+    return torch.cat([r, score], dim=-1).permute(0, 4, 1, 2, 3)
 
 
 def odd_channels(num_feature_channels: int) -> list[int]:

@@ -26,7 +26,7 @@ from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
 from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss
-from .noc_source import NOC_SOURCES, noc_l1, refinement_noc
+from .noc_source import NOC_SOURCES, lidar_noc_on_grid, noc_l1, refinement_noc
 from .refine import DepthRefiner
 from .refine_eval import box_iou_2d_torch
 
@@ -181,6 +181,8 @@ class MonoJSG(CenterNet3D):
         noc = out["noc"]
         if rc.noc_source != "predicted" or rc.noc_noise > 0 or rc.noc_dropout > 0:  # the diagnostic settings
             noc = refinement_noc(noc.detach(), batch, rc.noc_source, rc.noc_noise, rc.noc_dropout)
+        if rc.noc_source == "lidar":  # the lidar cells are the cost volume's NOC confidence
+            noc_weight = lidar_noc_on_grid(batch, tuple(noc.shape[-2:]))[1].to(noc.device, noc.dtype)
         if "noc_map" in batch and "mask" in batch:  # NOC quality at the lidar cells (logged; the curve's x axis)
             out["refine_noc_l1"] = torch.stack(noc_l1(noc.detach(), batch))
             out["head_noc_l1"] = torch.stack(noc_l1(out["noc"].detach(), batch))

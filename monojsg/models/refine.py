@@ -157,7 +157,7 @@ class DepthRefiner(nn.Module):
         if self.use_photo:
             c += 3
         self.feat_channels = c
-        extra = (2 if cfg.roi_scale_input else 0) + (2 if cfg.residual_input else 0)
+        extra = (2 if cfg.roi_scale_input else 0) + (3 if cfg.residual_input else 0)
         odd = odd_channels(c) + ([2 * (c + 2) + (2 if cfg.roi_scale_input else 0)] if cfg.residual_input else [])
         self.net = RefinementNet(2 * (c + 2) + extra, cfg, odd)
 
@@ -219,7 +219,8 @@ class DepthRefiner(nn.Module):
             P2: ``Tensor[B, 3, 4]`` of the input image.
             proposals: :class:`Proposals` (N in all).
             image: ``Tensor[B, 3, H_in, W_in]`` (needed for the photometric features).
-            noc_weight: optional ``Tensor[B, 1, Hn, Wn]`` NOC confidence in [0, 1] weighting the constraint energies.
+            noc_weight: optional ``Tensor[B, 1, Hn, Wn]`` NOC confidence in [0, 1]: it weights the constraint
+                energies and, with ``refine.residual_input``, the alignment score channel.
             per_image: the proposals are image-major, exactly this many per image (the top-K of each
                 image): every sampling is one ``grid_sample`` over the batch and the network runs
                 unchunked — a static graph (ONNX export), the same values.
@@ -271,7 +272,8 @@ class DepthRefiner(nn.Module):
             if cfg.roi_scale_input:
                 volume = torch.cat([volume, roi_scale_channels(sub.box2d, self.noc_stride, volume)], dim=1)
             if cfg.residual_input:
-                res = step_residual(geo["p_n"], geo["phat_n"], step[start : start + chunk], sub.depth, cfg.num_candidates)
+                w = self._roi_weight(noc_weight, sub, per_image)
+                res = step_residual(geo["p_n"], geo["phat_n"], step[start : start + chunk], sub.depth, cfg.num_candidates, w)
                 volume = torch.cat([volume, res.to(volume.dtype)], dim=1)
             logits, log_scale = self.net(volume)
             logits_all.append(logits)
@@ -284,6 +286,14 @@ class DepthRefiner(nn.Module):
         out["depth"] = proposals.depth + delta
         out["log_sigma"] = torch.log(step.clamp(min=1e-6)) + _full(torch.cat(scale_all))
         return out
+
+    def _roi_weight(self, noc_weight: Tensor | None, props: Proposals, per_image: int | None) -> Tensor | None:
+        """The ROI-aligned NOC confidence ``[N, H, W]`` (None without one)."""
+        if noc_weight is None:
+            return None
+        w = roi_align(noc_weight.float(), props.box2d, props.batch_idx, self.cfg.roi_size, self.noc_stride,
+                      self.cfg.sampling_ratio, per_image=per_image)  # fmt: skip
+        return w[:, 0]
 
     def _constraint_energy(
         self,

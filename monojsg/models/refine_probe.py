@@ -94,19 +94,35 @@ def _proposals(sc: dict[str, torch.Tensor], idx: torch.Tensor, cfg: RefineConfig
     return props, sc["depth"][idx]
 
 
+def degrade(sc: dict[str, torch.Tensor], coverage: float, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Keep the exact NOC on the car's own cells (``|NOC| ≤ 1``), of which a random share ``coverage``
+    of the rows (lidar scan lines), and put uniform values in [−1, 1]³ elsewhere, as lidar covers
+    part of a car and the head's NOC fills the rest; the kept cells are ``valid [n, 1, h, w]``."""
+    n, _, h, w = sc["noc_map"].shape
+    inside = (sc["noc_map"].abs() <= 1).all(1, keepdim=True)
+    rows = torch.rand((n, 1, h, 1), generator=generator) < coverage
+    valid = inside & rows
+    junk = torch.rand(sc["noc_map"].shape, generator=generator) * 2 - 1
+    return {**sc, "noc_map": torch.where(valid, sc["noc_map"], junk), "valid": valid.float()}
+
+
 def learn_perfect_cue(cfg: RefineConfig, steps: int = 200, batch: int = 24, train_scenes: int = 192,
                       test_scenes: int = 96, lr: float = 2e-3, sigma: float = 2.0, spread: float = 0.8,
-                      seed: int = 0) -> dict[str, Any]:  # fmt: skip
+                      coverage: float | None = None, seed: int = 0) -> dict[str, Any]:  # fmt: skip
     """Train the refiner of ``cfg`` on perfect-cue scenes; median |Δz| on held-out scenes before / after.
 
     ``sigma`` is every proposal's σ_z (the adaptive grid's Δz = λσ); priors are uniform within
-    ±``spread`` of the grid's half-range. Returns the figures (and ``seconds``).
+    ±``spread`` of the grid's half-range. With ``coverage`` the exact NOC stay on the car's cells of
+    that share of the rows only (:func:`degrade`), and the refiner gets them as its ``noc_weight``. Returns the
+    figures (and ``seconds``).
     """
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     cfg = replace(cfg, enabled=True, constraint="none", detach_geometry=True)
     tr = random_scenes(train_scenes, g)
     te = random_scenes(test_scenes, g)
+    if coverage is not None:
+        tr, te = degrade(tr, coverage, g), degrade(te, coverage, g)
     ref = DepthRefiner(cfg, feature_channels=tr["features"].shape[1], feature_stride=STRIDE, noc_stride=STRIDE)
     opt = torch.optim.Adam(ref.parameters(), lr=lr)
     t0 = time.perf_counter()
@@ -114,7 +130,8 @@ def learn_perfect_cue(cfg: RefineConfig, steps: int = 200, batch: int = 24, trai
     for _ in range(steps):
         idx = torch.randint(0, train_scenes, (batch,), generator=g)
         props, target = _proposals(tr, idx, cfg, sigma, g, spread)
-        out = ref(tr["features"][idx], tr["noc_map"][idx], tr["P2"][idx], props)
+        out = ref(tr["features"][idx], tr["noc_map"][idx], tr["P2"][idx], props,
+                  noc_weight=tr["valid"][idx] if "valid" in tr else None)  # fmt: skip
         loss = laplacian_depth_loss(out["depth"], out["log_sigma"], target).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -123,10 +140,10 @@ def learn_perfect_cue(cfg: RefineConfig, steps: int = 200, batch: int = 24, trai
     idx = torch.arange(test_scenes)
     props, target = _proposals(te, idx, cfg, sigma, torch.Generator().manual_seed(seed + 1), spread)
     with torch.no_grad():
-        out = ref(te["features"], te["noc_map"], te["P2"], props)
+        out = ref(te["features"], te["noc_map"], te["P2"], props, noc_weight=te.get("valid"))
     before = (props.depth - target).abs().tolist()
     after = (out["depth"] - target).abs().tolist()
     m0, m1 = statistics.median(before), statistics.median(after)
-    return {"steps": steps, "batch": batch, "median_abs_err_before_m": m0, "median_abs_err_after_m": m1,
+    return {"steps": steps, "batch": batch, "coverage": coverage, "median_abs_err_before_m": m0, "median_abs_err_after_m": m1,
             "median_rel_change": (m1 - m0) / m0, "frac_improved": sum(a < b for a, b in zip(after, before)) / len(after),
             "seconds": time.perf_counter() - t0}  # fmt: skip
