@@ -21,7 +21,8 @@ torch.set_num_threads(1)
 TINY = ["model.heads.head_conv=8", "model.backbone.channels=[8,8,16,16,32,32]", "model.refine.enabled=true",
         "model.heads.heading_roi=true", "model.refine.top_k=8", "model.decode.max_detections=10",
         "model.refine.roi_size=[7,7]", "model.refine.num_candidates=8", "model.refine.hidden_channels=8",
-        "model.decode.score_threshold=0.0", "data.loader.input_size=[64,128]"]  # fmt: skip
+        "model.refine.residual_input=true", "model.decode.score_threshold=0.0",
+        "data.loader.input_size=[64,128]"]  # fmt: skip
 
 
 def test_per_image_sampling_equals_the_per_image_loop():

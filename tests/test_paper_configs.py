@@ -43,6 +43,7 @@ def test_paper_config_builds_the_model_and_a_batch(name, shards):
     if refine:
         assert cfg.model.refine.num_candidates == 32 and cfg.model.refine.sampling == "adaptive"
         assert cfg.model.refine.iou_threshold == 0.5 and cfg.model.init_from and not cfg.model.freeze_detector
+        assert cfg.model.refine.residual_input  # issue 19: the network does not read the NOC without it
     else:
         assert cfg.optim.lr == 4e-3  # paper
     model = build_model(cfg.model)  # the configured model, full size

@@ -39,7 +39,7 @@ def test_diagnose_refine_net_cli(tmp_path, capsys):
     from monojsg.cli import main
 
     out = tmp_path / "net.json"
-    args = ["diagnose", "refine-net", "--variant", "paper", "all", "--steps", "3", "--batch", "4", "--json", str(out),
+    args = ["diagnose", "refine-net", "--variant", "paper", "all", "--steps", "3", "--coverage", "0.5", "--batch", "4", "--json", str(out),
             "--set", "num_candidates=8", "--set", "model.refine.roi_size=[6,6]", "--set", "hidden_channels=8"]  # fmt: skip
     assert main(args) == 0
     rows = json.loads(out.read_text())

@@ -17,8 +17,10 @@ here is a network problem, not a data one. One row per --variant:
   scale     plus the ROI's log size in feature cells (model.refine.roi_scale_input)
   all       residual + scale
 
+--coverage P keeps the exact NOC on the car's own cells of a share P of the rows and puts uniform
+junk elsewhere (background and the rows lidar missed), with the kept cells as the NOC confidence.
 Geometric features only (refine.features=geo): the random feature maps carry no signal. About
-half a minute per variant and 100 steps on one CPU thread. Writes --json if given.
+40 s per variant and 100 steps on one CPU thread. Writes --json if given.
 """
 
 VARIANTS = {
@@ -34,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cost-volume variants, one row each (default: paper residual)")
     p.add_argument("--steps", type=int, default=100, help="training steps per variant")
     p.add_argument("--batch", type=int, default=24, help="proposals per step")
+    p.add_argument("--coverage", type=float, default=None,
+                   help="keep the exact NOC on the car's cells of this share of the rows only, uniform junk "
+                        "elsewhere (as lidar covers part of a car); the kept cells are the NOC confidence")
     p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (the stage-2 configs' 2e-3)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="a model.refine option for every variant, e.g. --set num_candidates=16 (repeatable)")
@@ -70,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         kw = {**base, **VARIANTS[name]}
         if isinstance(kw.get("roi_size"), list):
             kw["roi_size"] = tuple(kw["roi_size"])
-        r = learn_perfect_cue(RefineConfig(**kw), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+        r = learn_perfect_cue(RefineConfig(**kw), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                              coverage=args.coverage)  # fmt: skip
         rows.append({"variant": name, **{k: v for k, v in kw.items()}, **r})
         print(f"{name:<10} {r['median_abs_err_before_m']:>17.3f} m {r['median_abs_err_after_m']:>6.3f} m"
               f" {100 * r['median_rel_change']:>+7.1f}% {100 * r['frac_improved']:>8.0f}% {r['seconds']:>6.0f}", flush=True)

@@ -12,6 +12,7 @@ model:
     lam: 0.1                                    # ours: the paper gives no lambda; +-1.6 sigma_z at D = 32
     roi_size: [14, 14]                          # official: RoIAlign 14x14 (the paper gives no size)
     features: geo+semantic                      # paper Table 5: the joint volume
+    residual_input: true                        # ours (issue 19): p^ - p in candidate steps + its score; without it the network does not read the NOC (docs/refinement.md)
     top_k: 20                                   # official: top-20 proposals per image
     iou_threshold: 0.5                          # paper: 2D IoU > 0.5 (official: 0.2)
     gt_jitter: true                             # official: jittered GT boxes as positives

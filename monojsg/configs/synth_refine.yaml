@@ -5,6 +5,10 @@ _base_: synth.yaml
 model:
   refine:
     enabled: true
+    # not in the paper (issue 19): the residual p^ - p in candidate steps and its alignment score;
+    # the paper's raw p, p^ channels alone do not let the network read depth from the NOC
+    # (monojsg diagnose refine-net; docs/refinement.md)
+    residual_input: true
 optim:
   lr: 5.0e-4
   warmup_iters: 10

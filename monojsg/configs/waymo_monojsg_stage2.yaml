@@ -11,6 +11,7 @@ model:
     lam: 0.1                                    # ours (no value in the paper)
     roi_size: [14, 14]                          # official
     features: geo+semantic                      # paper Table 5
+    residual_input: true                        # ours (issue 19, docs/refinement.md)
     top_k: 20                                   # official
     iou_threshold: 0.5                          # paper
 optim:
