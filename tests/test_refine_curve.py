@@ -59,6 +59,12 @@ def test_refine_curve_smoke_and_resume(shards, tmp_path, capsys):
     assert (out / "points" / names[0] / "last.pt").stat().st_mtime_ns == before
     again = json.loads((out / "curve.json").read_text())
     assert again["points"][1]["median_after_m"] == p3["median_after_m"]
+    # --plot-only draws the finished points of a larger set and trains nothing
+    capsys.readouterr()
+    assert main(args[:-len(TINY) - 1] + ["--noise", "0", "0.3", "0.6", "--plot-only", "--set", *TINY]) == 0
+    text = capsys.readouterr().out
+    assert "lidar_noise0.6_drop0] not finished" in text and "training stage 2" not in text
+    assert [p["name"] for p in json.loads((out / "curve.json").read_text())["points"]] == names
 
 
 def test_refine_curve_points_per_box_source():

@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the box geometry that places the NOC, one set of points each: 'predicted' (the "
                         "detector's dims, yaw, projected centre) and/or 'gt' (the matched GT's: a DIAGNOSTIC "
                         "that uses labels at test time, model.refine.box_source)")
+    p.add_argument("--plot-only", action="store_true",
+                   help="train and evaluate nothing: draw curve.json / curve.png from the points of this set "
+                        "that are finished under OUT/points (e.g. points run by several processes)")
     p.add_argument("--iters", type=int, default=300, help="stage-2 iterations per point")
     p.add_argument("--seed", type=int, default=0, help="seed of every point (training and the evaluation's noise)")
     p.add_argument("--train-shards", default=None, help="default: the config's data.train_shards")
@@ -180,6 +183,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{pt['name']}] reused {result}")
             rows.append(_row(pt, res))
             continue
+        if args.plot_only:
+            print(f"[{pt['name']}] not finished: left out (--plot-only)")
+            continue
         sets = [*args.overrides, "model.refine.enabled=true", f"model.init_from={init}", "model.freeze_detector=true",
                 f"model.refine.noc_source={pt['source']}", f"model.refine.noc_noise={pt['noise']}",
                 f"model.refine.noc_dropout={pt['dropout']}", f"model.refine.box_source={pt['box']}",
@@ -216,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
         rel = row["median_rel_change"]
         print(f"[{pt['name']}] NOC L1 {row['noc_l1']}; median |Δz| {row['median_before_m']} → {row['median_after_m']} m"
               f" ({'n/a' if rel is None else f'{100 * rel:+.1f} %'}); {time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+    if not rows:
+        print("error: no finished point to draw", file=sys.stderr)
+        return 2
     summary = {"config": str(cfg_path), "init_from": str(init), "iters": args.iters, "seed": args.seed,
                "train_shards": str(train_shards), "val_shards": str(val_shards), "dropout": args.dropout,
                "diagnostic": "noc_source=lidar uses lidar NOC and box_source=gt the labels at test time", "points": rows,
