@@ -1,10 +1,10 @@
 """Controlled proposal geometry for the refinement's cost volume (a **diagnostic**, issue 19).
 
 The cost volume places the proposal's NOC with its dims, yaw and projected centre. Lidar NOC alone
-therefore cannot tell whether the *learned* refinement reads depth from a good geometric cue: with
-the detector's dims (7–20 % off on the synthetic default) the cue is worse than the depth prior
-whatever the NOC, because a box ε larger placed ε further away projects the same (scale ambiguity,
-``docs/refinement.md``). ``model.refine.box_source`` separates the two:
+therefore does not make the geometric cue good: a dims error ε becomes a depth error of about ε,
+because a box ε larger placed ε further away projects the same (the scale ambiguity), and the
+detector's dims are 7–20 % off on the synthetic default (``docs/refinement.md``).
+``model.refine.box_source`` separates the NOC's share from the box's:
 
 - ``predicted`` (default, the method): the detector's dims, rotation_y and projected centre;
 - ``gt``: for every proposal whose best 2D IoU with a GT of its image is ≥ ``refine.iou_threshold``

@@ -118,9 +118,9 @@ class RefineConfig:
     semantic_channels: int = 16
     #: two more cost-volume channels, constant per proposal: log of the ROI's width and height in
     #: feature cells. The geometric features are divided by the ROI size (the paper's normalisation),
-    #: so without them the network cannot tell a 6-cell car from a 40-cell one, and the NOC grid's
-    #: quantisation bias (about a quarter cell at each edge: a relative depth bias ∝ 1 / size in
-    #: cells, docs/refinement.md) is not learnable. Not in the paper.
+    #: which hides how many cells a car covers, and the NOC grid's quantisation bias (about a
+    #: quarter cell at each edge) depends on that. Not in the paper; no measured gain so far
+    #: (docs/refinement.md).
     roi_scale_input: bool = False
     #: three more cost-volume channels: ``p̂_i − p`` in candidate steps and the alignment score
     #: ``exp(−‖·‖²/2)`` (times the NOC confidence, e.g. the lidar cells with ``noc_source: lidar``)

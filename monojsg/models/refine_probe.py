@@ -6,7 +6,7 @@ at the true pose, so the NOC placed at the true depth reproject exactly onto the
 proposals get the true dims, yaw and projected centre and a depth prior drawn inside the candidate
 grid. Everything the network needs is in the cost volume, so a network that cannot bring the
 median depth error far below the prior's here will not read depth from the NOC on real data
-either. It runs in about a minute on a CPU and answers in the network's terms what
+either. It runs in about 40 s a variant on one CPU thread and answers in the network's terms what
 ``diagnose refine-curve`` (hours of stage-2 training) measures on a detector.
 
 Scenes: the synthetic default's input (1242×375 scaled by 1/3 → 416×128, KITTI P2 scaled alike),
@@ -35,7 +35,7 @@ from monojsg.geometry import (
 )
 
 from .config import RefineConfig
-from .cost_volume import Proposals
+from .cost_volume import Proposals, depth_step
 from .losses import laplacian_depth_loss
 from .refine import DepthRefiner
 
@@ -84,11 +84,12 @@ def _proposals(sc: dict[str, torch.Tensor], idx: torch.Tensor, cfg: RefineConfig
                generator: torch.Generator, spread: float) -> tuple[Proposals, torch.Tensor]:
     """Proposals for scenes ``idx`` (batch index = position in ``idx``) with priors inside the grid."""
     n = len(idx)
-    step = cfg.lam * sigma if cfg.sampling == "adaptive" else cfg.uniform_step
+    sig = torch.full((n,), float(sigma))
+    step = depth_step(sig, cfg.sampling, cfg.lam, cfg.uniform_step, cfg.min_step, cfg.max_step)
     off = (2 * torch.rand(n, generator=generator) - 1) * spread * (cfg.num_candidates / 2) * step
     props = Proposals(
         batch_idx=torch.arange(n), box2d=sc["box2d"][idx], centre_uv=sc["centre_uv"][idx],
-        depth=sc["depth"][idx] + off, sigma=torch.full((n,), float(sigma)), dims=sc["dims"][idx],
+        depth=sc["depth"][idx] + off, sigma=sig, dims=sc["dims"][idx],
         ry=sc["ry"][idx], cls=torch.zeros(n, dtype=torch.long), score=torch.ones(n),
     )  # fmt: skip
     return props, sc["depth"][idx]
