@@ -50,34 +50,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
     import sys
-    from dataclasses import fields
     from pathlib import Path
 
     import torch
-    import yaml
 
     from monojsg.models.config import RefineConfig
     from monojsg.models.refine_probe import learn_perfect_cue
+    from monojsg.train.config import ConfigError, from_dict, parse_overrides
 
     torch.set_num_threads(max(1, args.threads))
-    names = {f.name for f in fields(RefineConfig)}
-    base: dict = {"features": "geo"}
-    for item in args.overrides:
-        key, sep, value = item.partition("=")
-        key = key.removeprefix("model.refine.")
-        if not sep or key not in names:
-            print(f"error: --set {item}: expected KEY=VALUE with KEY a model.refine option", file=sys.stderr)
-            return 2
-        base[key] = yaml.safe_load(value)
+    try:
+        base = {"features": "geo", **{k.removeprefix("model.refine."): v for k, v in parse_overrides(args.overrides)}}
+        cfgs = [(name, from_dict(RefineConfig, {**base, **VARIANTS[name]}, "model.refine")) for name in args.variant]
+    except ConfigError as exc:
+        print(f"error: {exc} (--set KEY=VALUE takes a model.refine option)", file=sys.stderr)
+        return 2
     rows = []
     print(f"{'variant':<10} {'median |dz| before':>19} {'after':>8} {'change':>8} {'improved':>9} {'s':>6}")
-    for name in args.variant:
-        kw = {**base, **VARIANTS[name]}
-        if isinstance(kw.get("roi_size"), list):
-            kw["roi_size"] = tuple(kw["roi_size"])
-        r = learn_perfect_cue(RefineConfig(**kw), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                              coverage=args.coverage)  # fmt: skip
-        rows.append({"variant": name, **{k: v for k, v in kw.items()}, **r})
+    for name, cfg in cfgs:
+        r = learn_perfect_cue(cfg, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, coverage=args.coverage)
+        rows.append({"variant": name, **base, **VARIANTS[name], **r})
         print(f"{name:<10} {r['median_abs_err_before_m']:>17.3f} m {r['median_abs_err_after_m']:>6.3f} m"
               f" {100 * r['median_rel_change']:>+7.1f}% {100 * r['frac_improved']:>8.0f}% {r['seconds']:>6.0f}", flush=True)
     if args.json:
