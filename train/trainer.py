@@ -434,7 +434,7 @@ class Trainer:
                             cb(self, self.iteration, last_record)
                     if bar is not None:
                         bar.update(1)
-                        bar.set_postfix(loss=f"{float(total):.3f}", sps=f"{n_img / max(dt, 1e-9):.1f}")
+                        bar.set_postfix(loss=f"{float(total.detach()):.3f}", sps=f"{n_img / max(dt, 1e-9):.1f}")
                     if tc.ckpt_every and self.iteration % tc.ckpt_every == 0:
                         self.save(periodic=True)
                     if tc.val_every and self.iteration % tc.val_every == 0 and self._has_val:

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1,
         help="torch CPU threads for training and inference (1 is fastest on a busy machine)",
     )
+    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="config overrides for both trainings, after the quick start's own (dotted keys, YAML values; "
+                        "e.g. data.loader.input_size=[64,192] for a faster run)")  # fmt: skip
     p.add_argument("--skip-training", action="store_true", help="stop after the data path (synth, preprocess, viz)")
 
 
@@ -51,9 +54,11 @@ def run(args: argparse.Namespace) -> int:
     log: list[tuple[str, str, float]] = []
 
     def stage(name: str, key: tuple[str, str | None], argv: list[str], output: Path | None = None) -> bool:
-        """Run one command; with ``output`` its printed output goes to that file instead of the terminal."""
+        """Run one command as the next numbered stage; with ``output`` its printed output goes to that
+        file instead of the terminal."""
         import contextlib
 
+        name = f"{len(log) + 1}. {name}"
         if key not in available:
             print(f"\n== {name}: skipped ('monojsg {' '.join(k for k in key if k)}' is not available)")
             log.append((name, "skipped", 0.0))
@@ -74,30 +79,30 @@ def run(args: argparse.Namespace) -> int:
 
     w = str(args.workers)
     stage(
-        "1. synthetic KITTI-format scenes",
+        "synthetic KITTI-format scenes",
         ("synth", "kitti"),
         ["synth", "kitti", "--out-dir", str(kitti), "--frames", str(args.frames), "--seed", str(args.seed),
          "--val-fraction", str(args.val_fraction), "--workers", w, "--resume"],
     )  # fmt: skip
     for split in ("train", "val"):
         stage(
-            f"2. preprocess ({split}) → Parquet shards",
+            f"preprocess ({split}) → Parquet shards",
             ("preprocess", "kitti"),
             ["preprocess", "kitti", "--root-path", str(kitti), "--out-dir", str(shards / split), "--split", split,
              "--workers", w, "--resume"],
         )  # fmt: skip
     stage(
-        "3. sanity pictures of the supervision",
+        "sanity pictures of the supervision",
         ("viz", "noc"),
         ["viz", "noc", str(shards / "val"), "--sample", "4", "--grid", "2x2", "--out-dir", str(out / "viz")],
     )
     stage(
-        "3b. depth-energy curves (paper Fig. 4)",
+        "depth-energy curves (paper Fig. 4)",
         ("viz", "energy"),
         ["viz", "energy", str(shards / "val"), "--sample", "2", "--class", "Car", "--out-dir", str(out / "viz")],
     )
     stage(
-        "3c. report of the supervision (tables, coverage, galleries)",
+        "report of the supervision (tables, coverage, galleries)",
         ("report", None),
         ["report", str(shards / "train"), "--compare", str(shards / "val"), "--names", "train", "val",
          "--out-dir", str(out / "report"), "--no-progress"],
@@ -191,28 +196,29 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
         f"seed={args.seed}",
         "train.ckpt_every=1000000",  # only last.pt
     ]
+    extra = list(args.overrides)
     threads = ["--threads", str(args.threads)]
     stage1 = out / "work" / "stage1"
     stage2 = out / "work" / "stage2"
-    if stage("4. train the proposal detector (stage 1)", ("train", None),
+    if stage("train the proposal detector (stage 1)", ("train", None),
              ["train", cfg1, "--work-dir", str(stage1), *threads, *_resume(stage1), "--set", *common,
-              f"train.max_iters={args.train_iters}", "optim.warmup_iters=10"]):  # fmt: skip
+              f"train.max_iters={args.train_iters}", "optim.warmup_iters=10", *extra]):  # fmt: skip
         stage(
-            "5. train the cost-volume refinement (stage 2)",
+            "train the cost-volume refinement (stage 2)",
             ("train", None),
             ["train", cfg2, "--work-dir", str(stage2), *threads, *_resume(stage2), "--set", *common,
              f"train.max_iters={args.refine_iters}", "optim.warmup_iters=5", "model.freeze_detector=true",
-             f"model.init_from={stage1 / 'last.pt'}"],
+             f"model.init_from={stage1 / 'last.pt'}", *extra],
         )  # fmt: skip
     ckpt = stage2 / "last.pt" if (stage2 / "last.pt").exists() else stage1 / "last.pt"
     val_ids = kitti / "ImageSets" / "val.txt"
     for tag, extra in (("refined", []), ("proposals", ["--no-refine"])):
         res = out / "results" / tag
-        if stage(f"6. inference on val ({tag})", ("infer", None),
+        if stage(f"inference on val ({tag})", ("infer", None),
                  ["infer", str(ckpt), "--shards", str(shards / "val"), "--out-dir", str(res), *threads,
                   "--no-progress", *extra]):  # fmt: skip
             stage(
-                f"7. KITTI evaluation ({tag})",
+                f"KITTI evaluation ({tag})",
                 ("eval", "kitti"),
                 ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(res),
                  "--ids", str(val_ids), "--quiet", "--json", str(out / "results" / f"eval_{tag}.json")],
@@ -221,7 +227,7 @@ def _training_stages(args, out, shards, kitti, stage) -> None:
     gt_pred = out / "results" / "gt_as_predictions"
     _write_gt_as_predictions(kitti / "training" / "label_2", val_ids, gt_pred)
     stage(
-        "8. KITTI evaluation of the GT as predictions (reference)",
+        "KITTI evaluation of the GT as predictions (reference)",
         ("eval", "kitti"),
         ["eval", "kitti", "--gt-dir", str(kitti / "training" / "label_2"), "--pred-dir", str(gt_pred), "--ids",
          str(val_ids), "--quiet", "--json", str(out / "results" / "eval_gt.json")],
