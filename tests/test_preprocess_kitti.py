@@ -295,3 +295,44 @@ def test_flip_of_real_noc_samples(sample_out):
     p = noc_to_camera(flip_noc(r.noc_xyz.astype(np.float64)), loc_f[i], r.obj_dims_hwl[i], ry_f[i])
     uv, _ = project(p, flip_projection(r.P2, W))
     assert len(i) > 100 and np.abs(uv - flip_uv(r.noc_uv.astype(np.float64), W)).max() < 0.01
+
+
+def _empty_tree(root: Path, ids: list[str]) -> None:
+    """A KITTI tree whose files exist but are empty (enough for the checks made before any work)."""
+    for sub, ext in SUBDIRS.items():
+        (root / "training" / sub).mkdir(parents=True, exist_ok=True)
+        for fid in ids:
+            (root / "training" / sub / f"{fid}{ext}").touch()
+
+
+def test_root_path_errors_say_what_is_wrong_and_where_to_point(tmp_path):
+    root = tmp_path / "kitti"
+    _empty_tree(root, ["000000"])
+    (root / "ImageSets").mkdir()
+    cases = {
+        tmp_path / "nope": r"nope: --root-path does not exist",
+        root / "training": rf"training: .*split folder itself .*use its parent, --root-path {root}$",
+        root / "training" / "velodyne": rf"velodyne: .*the velodyne/ folder of training/: use --root-path {root}$",
+        root / "ImageSets": rf"ImageSets: .*its parent holds them: use --root-path {root}$",
+        tmp_path: r"no 'training/' or 'testing/' folder here .*--root-path must be the folder that holds them",
+    }
+    for given, message in cases.items():
+        with pytest.raises(DataFormatError, match=message):
+            resolve_split(given, None)
+    assert resolve_split(root, None).frame_ids == ("000000",)
+
+
+def test_missing_ids_error_names_count_first_ids_and_the_two_ways_out(tmp_path, capsys):
+    root = tmp_path / "kitti"
+    _empty_tree(root, ["000000", "000003", "000007"])
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "train.txt").write_text("".join(f"{i:06d}\n" for i in range(12)))
+    (root / "ImageSets" / "sample_train.txt").write_text("000000\n000003\n000007\n")
+    assert cli_main(["preprocess", "kitti", "--root-path", str(root), "--out-dir", str(tmp_path / "o"),
+                     "--split", "train"]) == 1  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "train.txt: 9 of 12 ids have no image_2 file" in err
+    assert "first: 000001, 000002, 000004, 000005, 000006, …), nor calib, label_2 or velodyne files" in err
+    assert "3 of 12 ids have all their files" in err
+    assert "(--split FILE, or the NAME of an ImageSets/NAME.txt: sample_train, train)" in err
+    assert "(--on-error skip)" in err and not (tmp_path / "o").exists()

@@ -68,11 +68,28 @@ def resolve_root(root_path: str | Path) -> str:
     a string of the same kind.
     """
     root = os.fspath(root_path)
+
+    def holds_splits(folder: str) -> bool:
+        return storage.exists(storage.join(folder, "training")) or storage.exists(storage.join(folder, "testing"))
+
     for cand in (root, storage.join(root, "object")):
-        if storage.exists(storage.join(cand, "training")) or storage.exists(storage.join(cand, "testing")):
+        if holds_splits(cand):
             return cand
-    raise DataFormatError(root, "no 'training/' or 'testing/' folder here (nor under 'object/'); "
-                                "--root-path must be the folder that holds them")
+    if not storage.exists(root):
+        raise DataFormatError(root, "--root-path does not exist (it must be the KITTI folder that holds training/ "
+                                    "and ImageSets/, or their object/ parent)")
+    name = os.path.basename(root.rstrip("/"))
+    parent = _parent(root)
+    if name in FRAME_PARTS and parent and holds_splits(_parent(parent)):  # e.g. training/image_2
+        hint = f"it is the {name}/ folder of {os.path.basename(parent)}/: use --root-path {_parent(parent)}"
+    elif name in ("training", "testing") or any(storage.exists(storage.join(root, p)) for p in FRAME_PARTS):
+        hint = (f"it is a split folder itself ({name}/ with image_2/, calib/, ...): use its parent, "
+                f"--root-path {parent or '..'}")
+    elif parent and holds_splits(parent):  # e.g. ImageSets/, or an object/ beside training/
+        hint = f"its parent holds them: use --root-path {parent}"
+    else:
+        hint = "--root-path must be the folder that holds them"
+    raise DataFormatError(root, f"no 'training/' or 'testing/' folder here (nor under 'object/'); {hint}")
 
 
 def _absolute(uri: str) -> str:
@@ -336,13 +353,36 @@ def split_inputs(sp: KittiSplit) -> tuple[dict[str, list[str]], list[str]]:
         found[part] = by_id
     problems = []
     n = len(sp.frame_ids)
+    missing = {part: [f for f in sp.frame_ids if f not in found[part]] for part in parts}
+    done: set[str] = set()
     for part in parts:
-        miss = [f for f in sp.frame_ids if f not in found[part]]
-        if miss:
-            first = ", ".join(miss[:5]) + (", …" if len(miss) > 5 else "")
-            problems.append(f"{len(miss)} of {n} ids have no {part} file ({storage.join(folder, part)}; first: {first})")
+        miss = missing[part]
+        if not miss or part in done:
+            continue
+        same = [q for q in parts if q != part and q not in done and missing[q] == miss]  # one message, not four
+        done.update([part, *same])
+        first = ", ".join(miss[:5]) + (", …" if len(miss) > 5 else "")
+        nor = f", nor {_or_list(same)} files" if same else ""
+        problems.append(f"{len(miss)} of {n} ids have no {part} file ({storage.join(folder, part)}; first: {first}){nor}")
     inputs = {f: [found[p][f] for p in parts if f in found[p]] for f in sp.frame_ids}
     return inputs, problems
+
+
+def _or_list(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
+
+def missing_files_message(sp: KittiSplit, inputs: dict[str, list[str]], problems: list[str]) -> str:
+    """The error for ids of a split without their files: the counts and first ids (``problems`` of
+    :func:`split_inputs`), then the two ways out — a split file of the frames at hand, or ``--on-error skip``."""
+    parts = len(FRAME_PARTS) if sp.labelled else 2
+    complete = sum(len(v) == parts for v in inputs.values())
+    sets = _imagesets_dir(_parent(os.fspath(sp.folder)), _parent(os.fspath(sp.folder)))
+    names = [os.path.splitext(os.path.basename(u))[0] for u in storage.list_files(sets, suffix=".txt")]
+    named = f", or the NAME of an ImageSets/NAME.txt: {', '.join(names)}" if names else ""
+    return ("; ".join(problems) + f". Nothing converted: {complete} of {len(inputs)} ids have all their files. "
+            f"Either list only the frames you have in a split file (--split FILE{named}), or convert the {complete} "
+            "complete frames and record the others as skipped (--on-error skip)")
 
 
 def preprocess_kitti(
@@ -404,8 +444,7 @@ def preprocess_kitti(
     inputs, problems = split_inputs(sp)
     if problems:
         if on_error == "fail":  # checked before any work; the split file (or folder) is named
-            raise DataFormatError(sp.source, "; ".join(problems) + " (nothing converted; --on-error skip "
-                                             "converts the others)")
+            raise DataFormatError(sp.source, missing_files_message(sp, inputs, problems))
         for msg in problems:
             log(f"warning: {sp.source}: {msg}; those frames are skipped")
     config = {
