@@ -7,6 +7,7 @@ import itertools
 
 import cv2
 import numpy as np
+import pytest
 from test_viz import _record, _shard_dir
 
 from monojsg.cli import main
@@ -105,3 +106,65 @@ def test_score_threshold_hides_low_scores_and_says_how_many(tmp_path, capsys):
         pic = cv2.imread(str(out / "noc_000001.png"))
         amber[thr] = int((np.abs(pic.astype(int) - (0, 215, 255)).sum(-1) < 60).sum())
     assert 0 < amber["0.3"] < amber["0"] / 3
+
+
+def test_bev_extent_fits_the_objects_with_rings_to_the_farthest_rounded_up():
+    from monojsg.visualization.draw import BevCanvas, bev_extent
+
+    truck = np.array([[-1.5, 64.0], [1.5, 64.0], [1.5, 73.1], [-1.5, 73.1]])  # frame 000001's truck, 69 m
+    x_range, z_range, step = bev_extent(truck)
+    assert step == 10 and z_range == (0.0, pytest.approx(84.0)) and x_range[1] >= 30 / 70 * 84
+    canvas = BevCanvas(x_range, z_range, scale=750 / z_range[1], ring_step=step)
+    px = canvas.to_px(truck)
+    assert (px[:, 1] > 0.03 * canvas.height).all() and (px >= 0).all() and (px[:, 0] < canvas.width).all()
+    assert canvas._rings == [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0]
+    near = np.array([[-0.5, 6.0], [0.5, 6.0], [0.5, 8.2], [-0.5, 8.2]])  # an 8 m scene: rings every 2 m to 10 m
+    _, z_near, step_near = bev_extent(near)
+    assert step_near == 2 and z_near[1] == pytest.approx(10.5)
+    wide = np.array([[-25.0, 5.0], [25.0, 5.0]])  # objects far to the side widen the view
+    assert bev_extent(wide)[0] == (-26.0, 26.0)
+    assert bev_extent(np.zeros((0, 2)))[1][1] == pytest.approx(73.5)  # nothing to fit: KITTI's 70 m
+
+
+def _bar_height(img: np.ndarray) -> int:
+    """Rows of the grey (32) header bars above a picture: up to the first row that is mostly image."""
+    grey = (img == 32).all(-1).mean(1)  # text never covers 70 % of a row
+    return int(np.argmax(grey < 0.3))
+
+
+def _bright_runs(band: np.ndarray, level: int = 150) -> list[int]:
+    """Heights of the runs of rows of ``band`` that hold text (pixels brighter than ``level``)."""
+    rows = (band.max(axis=(1, 2)) > level).astype(int)
+    runs, n = [], 0
+    for r in rows:
+        if r:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    return runs + ([n] if n else [])
+
+
+def test_real_frames_truck_in_view_and_sheet_text_as_large_as_the_pictures(kitti_sample_root, tmp_path, capsys):
+    from monojsg.preprocessing.kitti import preprocess_kitti
+
+    split = tmp_path / "two.txt"
+    split.write_text("000001\n000002\n")
+    shards = tmp_path / "shards"
+    preprocess_kitti(kitti_sample_root, shards, split=str(split), progress=False, log=lambda m: None)
+    out = tmp_path / "viz"
+    assert main(["viz", "noc", str(shards), "--index", "0", "1", "--grid", "1x2", "--out-dir", str(out)]) == 0
+    pic = cv2.imread(str(out / "noc_000001.png"))
+    sheet = cv2.imread(str(out / "noc_grid.png"))
+    header = _bar_height(pic)
+    assert header == pic.shape[0] - 2 * 375  # two 375-px image panels below it
+    bev = pic[header:, 1242:]
+    truck = (np.abs(bev.astype(int) - (40, 110, 40)).sum(-1) < 10)  # CLASS_COLOURS["Truck"]
+    rows = np.flatnonzero(truck.any(1))
+    assert len(rows) and rows.min() > 20, "the 69 m truck runs off the top of the bird's-eye view"
+    label = (np.abs(bev.astype(int) - (73, 200, 73)).sum(-1) < 30)  # its label (readable() of the colour)
+    assert label[: rows.min()].any(1).sum() >= 6 or label[rows.max():].any(1).sum() >= 6
+    full = _bright_runs(pic[:header])[0]
+    legend, cell_first = _bright_runs(sheet[: _bar_height(sheet), :900])[:2]
+    assert cell_first >= 0.8 * full, (cell_first, full)  # shrunk 2x without the fix
+    assert legend >= 0.8 * full

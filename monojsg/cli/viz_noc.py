@@ -13,6 +13,10 @@ DESCRIPTION = (
 )
 
 
+#: Width (px) of one frame in the --grid contact sheet.
+SHEET_CELL_WIDTH = 900
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("shards", help="shard directory written by 'monojsg preprocess' (holds manifest.json)")
     sel = p.add_mutually_exclusive_group()
@@ -29,7 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="hide --pred-dir predictions scoring below this (the header says how many were hidden); 0 shows all",
     )
     p.add_argument("--class", dest="classes", nargs="+", help="only draw these classes (e.g. Car Pedestrian)")
-    p.add_argument("--grid", help="also write a contact sheet RxC (e.g. 3x2) of the drawn frames")
+    p.add_argument("--grid", metavar="RxC",
+                   help="also write noc_grid.png, a contact sheet of the first R×C drawn frames (e.g. 3x2), each "
+                        "with its text drawn larger so that it stays legible at the sheet's size; boxes are "
+                        "labelled #object and each frame's header lists its objects")  # fmt: skip
     p.add_argument("--export-3d", action="store_true", help="also write <id>_points.ply, <id>_boxes.ply and <id>.glb")
 
 
@@ -43,7 +50,18 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.geometry import DataFormatError, read_kitti_label
     from monojsg.schema import ShardError, ShardReader
     from monojsg.visualization import contact_sheet, export_frame_glb, export_frame_ply, render_frame
+    from monojsg.visualization.frames import SHEET_LEGEND, sheet_text_scale
     from monojsg.visualization.select import select_indices
+
+    grid = None
+    if args.grid:
+        try:
+            grid = tuple(int(v) for v in args.grid.lower().split("x"))
+            if len(grid) != 2 or min(grid) < 1:
+                raise ValueError
+        except ValueError:
+            print(f"error: --grid must look like 3x2, got {args.grid!r}", file=sys.stderr)
+            return 2
 
     try:
         reader = ShardReader(args.shards)
@@ -53,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    pictures, written = [], []
+    sheet_cells, written = [], []
     hidden_total = 0
     for i in tqdm(idx, desc="viz noc", unit="frame", disable=len(idx) < 3):
         rec = reader[i]
@@ -78,17 +96,14 @@ def run(args: argparse.Namespace) -> int:
         path = out / f"noc_{stem}.png"
         cv2.imwrite(str(path), pic, [cv2.IMWRITE_PNG_COMPRESSION, 6])
         written.append(path)
-        pictures.append(pic)
+        if grid and len(sheet_cells) < grid[0] * grid[1]:
+            sheet_cells.append(render_frame(rec, pred, args.classes, hidden_predictions=hidden, index_labels=True,
+                                            text_scale=sheet_text_scale(pic.shape[1], SHEET_CELL_WIDTH)))  # fmt: skip
         if args.export_3d:
             written += export_frame_ply(rec, out, stem)
             written.append(export_frame_glb(rec, out, stem))
-    if args.grid:
-        try:
-            r, c = (int(v) for v in args.grid.lower().split("x"))
-        except ValueError:
-            print(f"error: --grid must look like 3x2, got {args.grid!r}", file=sys.stderr)
-            return 2
-        sheet = contact_sheet(pictures, r, c)
+    if grid and sheet_cells:
+        sheet = contact_sheet(sheet_cells, *grid, cell_width=SHEET_CELL_WIDTH, legend=SHEET_LEGEND)
         path = out / "noc_grid.png"
         cv2.imwrite(str(path), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 6])
         written.append(path)

@@ -261,7 +261,7 @@ def rects_overlap(a: Sequence[float], b: Sequence[float]) -> bool:
 
 
 def place_labels(
-    anchors: np.ndarray, sizes: np.ndarray, image_size: tuple[int, int], gap: int = 2
+    anchors: np.ndarray, sizes: np.ndarray, image_size: tuple[int, int], gap: int = 2, taken: np.ndarray | None = None
 ) -> np.ndarray:
     """Non-overlapping positions for text labels, each as near its anchor as possible.
 
@@ -273,10 +273,11 @@ def place_labels(
         the image is large enough. Labels are placed in the given order (put the most important
         first): above the anchor's top-left, below its bottom-left, then stepping upwards and
         downwards in label-height steps, then sideways; a label that lands away from its anchor
-        should get a leader line (:func:`label_leader`).
+        should get a leader line (:func:`label_leader`). ``taken``: ``[T, 4]`` rectangles already
+        occupied (other text) that no label may overlap.
     """
     W, H = image_size
-    placed: list[np.ndarray] = []
+    placed: list[np.ndarray] = [] if taken is None else [np.asarray(t, float) for t in np.reshape(taken, (-1, 4))]
     out = np.zeros((len(anchors), 4))
     for k, ((ax1, ay1, _ax2, ay2), (w, h)) in enumerate(zip(np.asarray(anchors, float), np.asarray(sizes, float))):
         x0 = float(np.clip(ax1, 0, max(W - w, 0)))
@@ -318,16 +319,17 @@ def label_leader(label: Sequence[float], anchor: Sequence[float]) -> tuple[tuple
 
 
 def draw_labels(
-    image: np.ndarray, labels: Sequence[str], anchors: np.ndarray, colours: Sequence[Sequence[int]], style: Style
+    image: np.ndarray, labels: Sequence[str], anchors: np.ndarray, colours: Sequence[Sequence[int]], style: Style,
+    taken: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Draw ``labels`` near their ``anchors [K, 4]`` without overlap (:func:`place_labels`), with
-    leader lines for those that had to move away."""
+    """Draw ``labels`` near their ``anchors [K, 4]`` without overlap (:func:`place_labels`, which also
+    keeps them off the ``taken`` rectangles), with leader lines for those that had to move away."""
     out = image.copy()
     if not len(labels):
         return out
     sizes = np.array([text_size(t, style.font, style.thickness)[:2] for t in labels], float)
     sizes[:, 1] += np.array([text_size(t, style.font, style.thickness)[2] for t in labels])
-    rects = place_labels(np.asarray(anchors, float), sizes, (out.shape[1], out.shape[0]))
+    rects = place_labels(np.asarray(anchors, float), sizes, (out.shape[1], out.shape[0]), taken=taken)
     for r, a, col in zip(rects, anchors, colours):
         col = tuple(int(c) for c in col)
         lead = label_leader(r, a)
@@ -341,28 +343,65 @@ def draw_labels(
     return out
 
 
+#: Depth (m) a bird's-eye view shows when there is nothing to fit (KITTI's usual labelled range).
+BEV_DEFAULT_DEPTH = 70.0
+#: The farthest a bird's-eye view reaches (m), so that one wild prediction cannot shrink the scene.
+BEV_MAX_DEPTH = 120.0
+#: Lateral half-width per metre of depth when the objects need no more (KITTI's usual 60 m × 70 m view).
+BEV_HALF_WIDTH_PER_DEPTH = 30.0 / 70.0
+
+
+def bev_ring_step(depth: float) -> float:
+    """Spacing (m) of the range rings for a view ``depth`` metres deep: 3 to 10 rings."""
+    return 2.0 if depth <= 10 else 5.0 if depth <= 30 else 10.0
+
+
+def bev_extent(xz: np.ndarray, default_depth: float = BEV_DEFAULT_DEPTH, max_depth: float = BEV_MAX_DEPTH
+               ) -> tuple[tuple[float, float], tuple[float, float], float]:  # fmt: skip
+    """``(x_range, z_range, ring_step)`` of a bird's-eye view that holds every point of ``xz [M, 2]``
+    (camera-frame x, z of box corners, metres).
+
+    The rings go to the farthest point rounded up to a whole ring step (:func:`bev_ring_step`), the
+    depth axis ends 5 % past the last ring (room for its label and the labels above the farthest box),
+    and the lateral range is symmetric about the camera: the widest point plus 1 m, at least
+    :data:`BEV_HALF_WIDTH_PER_DEPTH` of the depth. Points beyond ``max_depth`` are left out; without
+    points the view is ``default_depth`` deep.
+    """
+    xz = np.asarray(xz, dtype=np.float64).reshape(-1, 2)
+    xz = xz[np.isfinite(xz).all(1) & (xz[:, 1] <= max_depth)]
+    far = float(xz[:, 1].max()) if len(xz) else default_depth
+    far = max(far, 1.0)
+    step = bev_ring_step(far)
+    rings_to = step * float(np.ceil(far / step - 1e-9))
+    z_hi = rings_to * 1.05
+    z_lo = min(0.0, float(np.floor(xz[:, 1].min()))) if len(xz) else 0.0
+    half = float(np.ceil(max(np.abs(xz[:, 0]).max() + 1.0 if len(xz) else 0.0, BEV_HALF_WIDTH_PER_DEPTH * z_hi)))
+    return (-half, half), (z_lo, z_hi), step
+
+
 class BevCanvas:
     """Bird's-eye view of the rectified camera frame: x right, z forward (up in the picture).
 
-    ``x_range`` / ``z_range`` in metres, ``scale`` pixels per metre, text and lines sized by
-    ``style``. Box labels are collected and placed without overlap by :meth:`finish`.
+    ``x_range`` / ``z_range`` in metres, ``scale`` pixels per metre, range rings every ``ring_step``
+    metres (labelled just inside each ring), text and lines sized by ``style``. Box labels are
+    collected and placed without overlap by :meth:`finish`. :func:`bev_extent` fits the ranges to a
+    frame's objects.
     """
 
     def __init__(
-        self, x_range=(-30.0, 30.0), z_range=(0.0, 70.0), scale: float = 8.0, style: Style | None = None
-    ) -> None:
+        self, x_range=(-30.0, 30.0), z_range=(0.0, 70.0), scale: float = 8.0, style: Style | None = None,
+        ring_step: float = 10.0,
+    ) -> None:  # fmt: skip
         self.x_range, self.z_range, self.scale = x_range, z_range, scale
         self.style = style or Style(1.0)
         self.width = int(round((x_range[1] - x_range[0]) * scale))
         self.height = int(round((z_range[1] - z_range[0]) * scale))
         self.image = np.full((self.height, self.width, 3), 18, np.uint8)
         self._labels: list[tuple[str, np.ndarray, tuple[int, int, int]]] = []
-        small = self.style.font * 0.8
-        for d in range(10, int(z_range[1]) + 1, 10):  # range rings every 10 m
-            cv2.circle(self.image, self.to_px(np.array([[0.0, 0.0]]))[0].tolist(), int(d * scale), (55, 55, 55),
-                       self.style.thin)  # fmt: skip
-            put_text(self.image, f"{d} m", (self.width // 2 + 4, self.height - int(d * scale) - 3), (120, 120, 120),
-                     small, self.style.thin)  # fmt: skip
+        origin = self.to_px(np.array([[0.0, 0.0]]))[0]
+        self._rings = [k * ring_step for k in range(1, int(np.floor(z_range[1] / ring_step + 1e-9)) + 1)]
+        for d in self._rings:
+            cv2.circle(self.image, origin.tolist(), int(round(d * scale)), (55, 55, 55), self.style.thin)
 
     def to_px(self, xz: np.ndarray) -> np.ndarray:
         """``[M, 2]`` (x, z) metres → integer pixel (col, row)."""
@@ -389,11 +428,21 @@ class BevCanvas:
             self._labels.append((label, rect, col))
 
     def finish(self) -> np.ndarray:
-        """The canvas with the collected box labels drawn (nearest box first, no overlaps)."""
+        """The canvas with the range rings' labels (over the boxes, just inside each ring's top) and the
+        collected box labels (nearest box first, off the ring labels and each other) drawn."""
+        out = self.image.copy()
+        style = Style(self.style.unit * 0.8)
+        origin = self.to_px(np.array([[0.0, 0.0]]))[0]
+        rings = []
+        for d in self._rings:
+            text = f"{d:g} m"
+            w, asc, desc = text_size(text, style.font, style.thin)
+            x, top = int(origin[0]) + 4, int(origin[1]) - int(round(d * self.scale)) + 3
+            put_text(out, text, (x + halo_width(style.thin), top + asc), (150, 150, 150), style.font, style.thin)
+            rings.append([x, top, x + w, top + asc + desc])
         if not self._labels:
-            return self.image
+            return out
         order = sorted(range(len(self._labels)), key=lambda k: -self._labels[k][1][3])  # largest row = nearest
         labs = [self._labels[k] for k in order]
-        style = Style(self.style.unit * 0.8)
-        return draw_labels(self.image, [t for t, _, _ in labs], np.stack([r for _, r, _ in labs]),
-                           [c for _, _, c in labs], style)  # fmt: skip
+        return draw_labels(out, [t for t, _, _ in labs], np.stack([r for _, r, _ in labs]),
+                           [c for _, _, c in labs], style, taken=np.array(rings, float).reshape(-1, 4))  # fmt: skip

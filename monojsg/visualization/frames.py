@@ -26,6 +26,7 @@ from .draw import (
     PRED_COLOUR,
     BevCanvas,
     Style,
+    bev_extent,
     class_colour,
     draw_box3d,
     draw_labels,
@@ -60,16 +61,24 @@ def render_frame(
     classes: Sequence[str] | None = None,
     bev: BevCanvas | None = None,
     hidden_predictions: int = 0,
+    text_scale: float = 1.0,
+    index_labels: bool = False,
 ) -> np.ndarray:
     """Compose the sanity picture of one frame; returns BGR ``uint8``.
 
-    Text, line widths and dots scale with the image width (:class:`~.draw.Style`); labels are
-    placed without overlap (nearest object first) with leader lines where they had to move.
-    ``hidden_predictions`` (predictions dropped by a score threshold) is named in the header.
+    Text, line widths and dots scale with the image width (:class:`~.draw.Style`), times
+    ``text_scale`` (a picture to be shown smaller, e.g. in a contact sheet, is drawn with
+    proportionally larger text so that it stays legible there); labels are placed without overlap
+    (nearest object first) with leader lines where they had to move. The bird's-eye view fits the
+    drawn boxes (:func:`~.draw.bev_extent`) unless ``bev`` is given. ``index_labels``: boxes are
+    labelled ``#i`` only and the header lists each object (``#i class depth n=NOC``) instead of the
+    legend (for contact sheets: :data:`SHEET_LEGEND`). ``hidden_predictions`` (predictions dropped
+    by a score threshold) is named in the header.
     """
     img = decode_image(record)
     h, w = img.shape[:2]
-    style = Style.for_width(w)
+    base = Style.for_width(w)
+    style = Style(base.unit * float(text_scale))
     P2 = np.asarray(record.P2, dtype=np.float64).reshape(3, 4)
     objs = record.objects()
     sel = _selected(record, classes)
@@ -92,7 +101,7 @@ def render_frame(
             panel_b = draw_box3d(panel_b, uv[j], z[j], col, style.line)
             anchor = _anchor(uv[j], z[j], w, h)
             if anchor is not None:
-                text = f"#{i} {objs.cls[i]} {objs.location[i, 2]:.1f}m n={int(record.obj_num_noc[i])}"
+                text = f"#{i}" if index_labels else _object_text(record, i)
                 labels.append((float(objs.location[i, 2]), text, anchor, col))
     if predictions is not None and len(predictions):
         puv, pz = project_box_corners(predictions.location, predictions.dims_hwl, predictions.rotation_y, P2)
@@ -106,17 +115,23 @@ def render_frame(
     panel_b = draw_labels(panel_b, [t for _, t, _, _ in labels], np.array([a for _, _, a, _ in labels]).reshape(-1, 4),
                           [c for _, _, _, c in labels], style)  # fmt: skip
 
-    # (c) bird's-eye view
-    canvas = bev or BevCanvas(scale=max(2.0, 2 * h / 70.0), style=style)
+    # (c) bird's-eye view, its range fitted to the boxes drawn
+    if bev is None:
+        xz = [objs[sel].corners()[:, :4][..., [0, 2]].reshape(-1, 2)] if len(sel) else []
+        if predictions is not None and len(predictions):
+            xz.append(predictions.corners()[:, :4][..., [0, 2]].reshape(-1, 2))
+        x_range, z_range, ring = bev_extent(np.concatenate(xz) if xz else np.zeros((0, 2)))
+        bev = BevCanvas(x_range, z_range, scale=2 * h / (z_range[1] - z_range[0]), style=style, ring_step=ring)
+    canvas = bev
     if record.lidar_xyz is not None and len(record.lidar_xyz):
         canvas.points(np.asarray(record.lidar_xyz)[:, [0, 2]], np.array([150, 150, 150], np.uint8),
-                      max(1, style.dot - 1))  # fmt: skip
+                      max(1, base.dot - 1))  # fmt: skip
     if keep_noc.any():
         canvas.points(_noc_cam_xz(record, keep_noc), palette[noc_idx[keep_noc]], style.dot)
     if len(sel):
         corners = objs[sel].corners()
         for j, i in enumerate(sel):
-            canvas.box(corners[j], class_colour(objs.cls[i]), style.line, f"#{i} {objs.cls[i]}")
+            canvas.box(corners[j], class_colour(objs.cls[i]), style.line, f"#{i}" if index_labels else f"#{i} {objs.cls[i]}")
     if predictions is not None and len(predictions):
         for c in predictions.corners():
             canvas.box(c, PRED_COLOUR, style.thin)
@@ -134,11 +149,25 @@ def render_frame(
         first.append(f"{len(predictions)} predictions drawn (amber)")
         if hidden_predictions:
             first.append(f"{hidden_predictions} below the score threshold hidden")
-    legend = ["top: NOC samples, colour = NOC (x, y, z) -> (R, G, B)",
-              "middle: visible masks + 3D boxes (X = front face), labels #object class depth n=NOC samples",
-              "right: bird's-eye view (lidar grey, NOC by object)"]  # fmt: skip
-    header = header_bar(body.shape[1], [first, legend], style)
+    second = [_object_text(record, i) for i in sel] if index_labels else LEGEND
+    header = header_bar(body.shape[1], [first, second] if second else [first], style)
     return np.concatenate([header, body], axis=0)
+
+
+#: What the three panels of :func:`render_frame` show (the header's second line).
+LEGEND = ["top: NOC samples, colour = NOC (x, y, z) -> (R, G, B)",
+          "middle: visible masks + 3D boxes (X = front face), labels #object class depth n=NOC samples",
+          "right: bird's-eye view (lidar grey, NOC by object)"]  # fmt: skip
+#: The legend of a contact sheet of pictures drawn with ``index_labels`` (once, above the sheet).
+SHEET_LEGEND = [*LEGEND[:1], "middle: visible masks + 3D boxes (X = front face), labelled #object",
+                "right: bird's-eye view (lidar grey, NOC by object)",
+                "each header lists #object class depth n=NOC samples"]  # fmt: skip
+
+
+def _object_text(record: FrameRecord, i: int) -> str:
+    """``#i class depth n=NOC`` of object ``i``: the label of its box, or its entry in a sheet's header."""
+    z = float(np.asarray(record.obj_location).reshape(-1, 3)[i, 2])
+    return f"#{i} {record.obj_class[i]} {z:.1f}m n={int(record.obj_num_noc[i])}"
 
 
 def _anchor(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray | None:
@@ -164,8 +193,17 @@ def _noc_cam_xz(record: FrameRecord, keep: np.ndarray) -> np.ndarray:
     return pts[:, [0, 2]]
 
 
-def contact_sheet(images: Sequence[np.ndarray], rows: int, cols: int, cell_width: int = 900) -> np.ndarray:
-    """Tile pictures into a ``rows × cols`` grid, each resized to ``cell_width`` wide."""
+def sheet_text_scale(picture_width: int, cell_width: int) -> float:
+    """The ``text_scale`` of :func:`render_frame` for a picture ``picture_width`` px wide that a contact
+    sheet shows ``cell_width`` px wide: its text then has the picture's own size on the sheet."""
+    return max(1.0, picture_width / max(cell_width, 1))
+
+
+def contact_sheet(
+    images: Sequence[np.ndarray], rows: int, cols: int, cell_width: int = 900, legend: Sequence[str] | None = None
+) -> np.ndarray:
+    """Tile pictures into a ``rows × cols`` grid, each resized to ``cell_width`` wide, under a header bar
+    of ``legend`` (wrapped to the sheet's width) when given."""
     cells = []
     for im in images[: rows * cols]:
         s = cell_width / im.shape[1]
@@ -176,4 +214,7 @@ def contact_sheet(images: Sequence[np.ndarray], rows: int, cols: int, cell_width
     blank = np.zeros((ch, cell_width, 3), np.uint8)
     cells = [np.pad(c, ((0, ch - c.shape[0]), (0, 0), (0, 0))) for c in cells]
     cells += [blank] * (rows * cols - len(cells))
-    return np.concatenate([np.concatenate(cells[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
+    sheet = np.concatenate([np.concatenate(cells[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
+    if legend:
+        sheet = np.concatenate([header_bar(sheet.shape[1], [list(legend)], Style(1.0)), sheet], axis=0)
+    return sheet
