@@ -309,9 +309,15 @@ window.addEventListener('load', function () {
     var im = document.images[i];
     if (!(im.complete && im.naturalWidth > 0)) bad.push(im.getAttribute('src'));
   }
+  var wrapped = [];
+  var nw = document.querySelectorAll('code .nw');
+  for (var j = 0; j < nw.length; j++) {
+    if (nw[j].getClientRects().length > 1) wrapped.push(nw[j].textContent);
+  }
   var p = document.createElement('pre');
   p.id = '__check';
-  p.textContent = JSON.stringify({images: document.images.length, bad: bad, errors: window.__errors});
+  p.textContent = JSON.stringify({images: document.images.length, bad: bad, errors: window.__errors,
+                                 wrapped: wrapped});
   document.body.appendChild(p);
 });
 </script>"""
@@ -363,7 +369,19 @@ def test_page_renders_in_headless_chromium(synth_report, tmp_path):
     page = (out / "index.html").read_text()
     for it in items:
         assert it["caption"][0].startswith(f"#{it['object']} ") and it["caption"][1] == it["frame_id"]
-        assert f"{it['caption'][0]}<br>{it['frame_id']}" in page
+        # the crop carries this label; the caption below it does not repeat it
+        assert f"{it['caption'][0]}<br>" not in page and f'alt="{it["caption"][0]} {it["frame_id"]}"' in page
+    assert state["wrapped"] == [], state  # no copy-paste command breaks inside a flag or a flag and its value
+
+
+def test_command_html_wraps_only_between_arguments():
+    from monojsg.report.html import command_html
+
+    out = command_html("monojsg viz noc 'runs/my shards/val' --frame-id 000007 --out-dir viz")
+    assert out.count('class="nw"') == 6 and '<span class="nw">--frame-id 000007</span>' in out
+    assert "&#x27;runs/my shards/val&#x27;" in out or "'runs/my shards/val'" in out  # still quoted for the shell
+    long = command_html("monojsg viz noc /data/a/very/long/path/to/the/shards/of/val --frame-id x")
+    assert '<span class="path">/<wbr>data/<wbr>a/' in long
 
 
 # --- real samples ---------------------------------------------------------------------------

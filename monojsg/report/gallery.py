@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,7 +65,7 @@ def render_gallery(
         name = f"{prefix}_{k:02d}.png"
         cv2.imwrite(str(folder / name), pic, [cv2.IMWRITE_PNG_COMPRESSION, 6])
         pics[k] = pic
-        cmd = f"monojsg viz noc {root} --frame-id {row['frame_id']} --out-dir viz"
+        cmd = shlex.join(["monojsg", "viz", "noc", str(root), "--frame-id", str(row["frame_id"]), "--out-dir", "viz"])
         items.append(GalleryItem(f"{rel_dir}/{name}", row["frame_id"], fi, int(row["object"]), lines, cmd))
     items.sort(key=lambda it: int(it.path.rsplit("_", 1)[1].split(".")[0]))
     ordered = [pics[k] for k in range(len(rows))]

@@ -21,7 +21,8 @@ td.l,th.l{text-align:left}
 img.plot{max-width:100%;border:1px solid #eee}
 .gallery{display:flex;flex-wrap:wrap;gap:10px}
 figure{margin:0;width:220px;font-size:0.78em} figure img{width:220px;display:block}
-figcaption code{font-size:0.95em;word-break:break-all}
+figcaption code{font-size:0.95em;display:block;margin-top:2px}
+code .nw{white-space:nowrap} code .path{overflow-wrap:anywhere}
 code{background:#f5f5f5;padding:1px 3px}
 .note{color:#555}
 """
@@ -44,15 +45,41 @@ def _pct(v) -> str:
     return "–" if v is None else f"{100 * v:.0f} %"
 
 
+def command_html(command: str) -> str:
+    """A shell command for a narrow caption: it wraps only between arguments, never inside a flag or
+    between a flag and a short value (``--frame-id 000007`` stays on one line); a long path may
+    wrap, after a ``/`` where it has one."""
+    import shlex
+
+    words = shlex.split(command)
+    parts: list[str] = []
+    i = 0
+    while i < len(words):
+        w = words[i]
+        nxt = words[i + 1] if i + 1 < len(words) else None
+        if w.startswith("-") and nxt is not None and not nxt.startswith("-") and len(nxt) <= 24:
+            parts.append(f'<span class="nw">{_e(shlex.quote(w))} {_e(shlex.quote(nxt))}</span>')
+            i += 2
+            continue
+        if w.startswith("-") or len(w) <= 24:
+            parts.append(f'<span class="nw">{_e(shlex.quote(w))}</span>')
+        else:
+            parts.append('<span class="path">' + _e(shlex.quote(w)).replace("/", "/<wbr>") + "</span>")
+        i += 1
+    return " ".join(parts)
+
+
 def _gallery(items: list[GalleryItem], empty: str) -> str:
+    """The crops with what they do not show themselves: the suspicion reason (the crop carries
+    ``#object class depth n=NOC`` and the frame id) and the command that opens the frame."""
     if not items:
         return f'<p class="note">{_e(empty)}</p>'
     figs = []
     for it in items:
-        cap = "<br>".join(_e(x) for x in it.caption)
+        extra = "".join(f"{_e(x)}<br>" for x in it.caption[2:])
         figs.append(
-            f'<figure><img src="{_e(it.path)}" alt="{_e(it.frame_id)} object {it.object}" width="220">'
-            f"<figcaption>{cap}<br><code>{_e(it.command)}</code></figcaption></figure>"
+            f'<figure><img src="{_e(it.path)}" alt="{_e(" ".join(it.caption[:2]))}" width="220">'
+            f"<figcaption>{extra}<code>{command_html(it.command)}</code></figcaption></figure>"
         )
     return '<div class="gallery">' + "".join(figs) + "</div>"
 
@@ -127,8 +154,9 @@ def write_index(
         parts.append(
             '<p class="note">Near (&lt; 30 m), large (≥ 40 px), unoccluded, untruncated objects with few NOC samples, '
             "or a mean reprojection residual above 0.5 px (suspicion ≥ 1); most suspicious first. "
-            "Each caption names the frame id and object index (<code>#i</code>, the label in "
-            "<code>monojsg viz noc</code>).</p>"
+            "Each crop is labelled with its object index (<code>#i</code>, the label in <code>monojsg viz noc</code>), "
+            "class, depth, NOC samples and frame id; below it, the reason it is suspicious and the command that "
+            "opens its frame.</p>"
         )
         parts.append(_gallery(galleries.get(f"suspicious{s_i}", []), "No object is suspicious by these rules."))
         parts.append(f"<h2>Random objects{_e(tag)}</h2>")
