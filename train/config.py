@@ -91,6 +91,9 @@ class TrainLoopConfig:
     tensorboard: bool = True
     progress: bool = True
     find_unused_parameters: bool = False  # DDP
+    #: torch CPU threads (``torch.set_num_threads``) for the run; 0 keeps torch's default (one per core).
+    #: ``monojsg train --threads N`` overrides it. The CPU presets (kitti_cpu.yaml, waymo_cpu.yaml) set it.
+    threads: int = 0
 
 
 @dataclass

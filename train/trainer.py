@@ -215,6 +215,8 @@ class Trainer:
 
     def _setup(self) -> None:
         cfg = self.cfg
+        if cfg.train.threads > 0:
+            torch.set_num_threads(int(cfg.train.threads))
         seed_everything(cfg.seed, cfg.train.deterministic)
         if self.train_loader is None:
             from .data import build_loader

@@ -73,8 +73,21 @@ GROUP_HELP = {
 }
 
 
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Keeps the line breaks of a command's description and shows every flag's default."""
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the line breaks of a command's description and shows each option's default once.
+
+    ``(default: X)`` is appended where it says something: not for a default of None, False or an
+    empty list (nothing given means nothing done), nor where the help text already names its default
+    (``... (default: runs/<config name>)``, ``%(default)s``).
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (default is argparse.SUPPRESS or default is None or default is False or default == [] or "default" in text
+                or not (action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE))):
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def _load(module_name: str):

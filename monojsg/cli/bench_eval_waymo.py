@@ -16,8 +16,8 @@ printing the time and the metrics table. Done-when target: 40,000 frames × ~10 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=40_000, help="number of frames")
     parser.add_argument("--boxes", type=int, default=10, help="mean GT boxes per frame")
-    parser.add_argument("--mode", choices=("3d", "let"), default="3d")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--mode", choices=("3d", "let"), default="3d", help="3D AP/APH or camera-only LET-AP (as eval waymo --mode)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the generated frames and predictions")
     parser.add_argument("--json", help="write the timings and headline metrics here")
 
 

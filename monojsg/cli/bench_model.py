@@ -17,10 +17,10 @@ Timings on a machine shared with other jobs are pessimistic.
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-size", type=int, nargs=2, default=[384, 1280], metavar=("H", "W"), help="input size")
-    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--batch-size", type=int, default=1, help="images per forward pass")
     p.add_argument("--device", default="all", help="cpu, cuda, or all (cpu, plus cuda when available)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs (median) after --warmup runs")
-    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=1, help="untimed runs before the timed ones")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--head-conv", type=int, default=256, help="head channels (kitti.yaml: 256)")
     p.add_argument("--no-memory", action="store_true", help="skip the CPU peak-RSS child processes")
