@@ -241,3 +241,32 @@ def test_cli_report_and_json(tmp_path, capsys):
     (tmp_path / "pred" / "000003.txt").write_text("Car 0 0 0 1 2 3\n")
     rc = cli_main(["eval", "kitti", "--gt-dir", str(tmp_path / "gt"), "--pred-dir", str(tmp_path / "pred")])
     assert rc == 2 and "000003.txt:1" in capsys.readouterr().err
+
+
+def test_shard_ground_truth_gives_the_label_files_table(kitti_sample_root, tmp_path):
+    """evaluate_kitti_shards (the labels preprocess stored) = evaluate_kitti_dirs (label_2) on the real frames."""
+    from monojsg.preprocessing.kitti import preprocess_kitti
+
+    from monojsg.evaluation.kitti import evaluate_kitti_shards, read_shard_ground_truth
+    from monojsg.geometry import read_kitti_label, write_kitti_label
+
+    shards = tmp_path / "shards"
+    preprocess_kitti(kitti_sample_root, shards, progress=False, log=lambda m: None)
+    labels = kitti_sample_root / "training" / "label_2"
+    rng = np.random.default_rng(0)
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    for k, fid in enumerate(f"{i:06d}" for i in range(8)):
+        objs = read_kitti_label(labels / f"{fid}.txt")
+        objs = objs[np.asarray([c != "DontCare" for c in objs.cls], bool)]
+        objs.location = objs.location + rng.normal(0, 0.4, objs.location.shape)  # some hits, some misses
+        objs.score = rng.uniform(0.1, 1.0, len(objs))
+        if k != 3:  # a frame without a result file
+            write_kitti_label(pred / f"{fid}.txt", objs, with_score=True)
+    gt = read_shard_ground_truth(shards)
+    assert sorted(gt) == [f"{i:06d}" for i in range(8)] and sum(len(g) for g in gt.values()) == 37  # DontCare kept
+    a = evaluate_kitti_shards(shards, pred)
+    b = evaluate_kitti_dirs(labels, pred)
+    assert a.format_report() == b.format_report() and a.headline() == b.headline()
+    np.testing.assert_array_equal(a.ap, b.ap)
+    assert 0 < a.value("Car", "3d", "moderate", "R40", "loose") < 100

@@ -13,7 +13,10 @@ from .evaluate import (
     KittiEvalResult,
     evaluate_kitti,
     evaluate_kitti_dirs,
+    evaluate_kitti_shards,
     read_kitti_dirs,
+    read_result_files,
+    read_shard_ground_truth,
     read_split_file,
 )
 from .protocol import (
@@ -37,6 +40,9 @@ __all__ = [
     "KittiEvalResult",
     "evaluate_kitti",
     "evaluate_kitti_dirs",
+    "evaluate_kitti_shards",
     "read_kitti_dirs",
+    "read_result_files",
+    "read_shard_ground_truth",
     "read_split_file",
 ]

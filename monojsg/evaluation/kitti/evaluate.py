@@ -1,4 +1,5 @@
-"""``evaluate_kitti`` / ``evaluate_kitti_dirs`` and their result, :class:`KittiEvalResult`."""
+"""``evaluate_kitti`` / ``evaluate_kitti_dirs`` (label files) / ``evaluate_kitti_shards`` (labels stored in
+shards) and their result, :class:`KittiEvalResult`."""
 
 from __future__ import annotations
 
@@ -277,14 +278,57 @@ def read_kitti_dirs(
         id_list = read_split_file(ids)
     else:
         id_list = [str(i) for i in ids]
-    gt: dict[str, KittiObjects] = {}
-    dt: dict[str, KittiObjects] = {}
-    for i in id_list:
-        gt[i] = read_kitti_label(gt_root / f"{i}.txt", with_score=False)
-        p = pred_root / f"{i}.txt"
+    gt = {i: read_kitti_label(gt_root / f"{i}.txt", with_score=False) for i in id_list}
+    return gt, read_result_files(pred_root, id_list)
+
+
+def read_result_files(pred_dir: str | os.PathLike, ids: Iterable[str]) -> dict[str, KittiObjects]:
+    """The KITTI result files ``pred_dir/<id>.txt`` (16 fields, with score) of the frames ``ids`` that
+    have one (a missing file = no detections); a malformed line raises :class:`DataFormatError`."""
+    root = Path(pred_dir)
+    if not root.is_dir():
+        raise DataFormatError(root, "prediction folder not found")
+    out: dict[str, KittiObjects] = {}
+    for i in ids:
+        p = root / f"{i}.txt"
         if p.is_file():
-            dt[i] = read_kitti_label(p, with_score=True)
-    return gt, dt
+            out[i] = read_kitti_label(p, with_score=True)
+    return out
+
+
+#: The shard columns that hold a frame's label_2 objects.
+SHARD_GT_COLUMNS = ("dataset", "obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
+                    "obj_location", "obj_rotation_y")  # fmt: skip
+
+
+def read_shard_ground_truth(shards: str | os.PathLike) -> dict[str, KittiObjects]:
+    """The ground truth a KITTI shard set stores, by frame id: every ``label_2`` object of each frame
+    as ``monojsg preprocess kitti`` read it (DontCare included, float64 as in the file), so that
+    :func:`evaluate_kitti` gives the same values as on the label files. Raises
+    :class:`~monojsg.schema.ShardError` for a shard set that is not KITTI or has no labels (the
+    test split)."""
+    from monojsg.schema import ShardError, ShardReader
+
+    reader = ShardReader(shards, columns=SHARD_GT_COLUMNS)
+    if reader.manifest.dataset != "kitti":
+        raise ShardError(f"{shards}: a {reader.manifest.dataset!r} shard set, not KITTI (monojsg preprocess kitti)")
+    if reader.manifest.config.get("labelled") is False:
+        raise ShardError(f"{shards}: split {reader.manifest.split!r} has no labels (KITTI testing/); nothing to evaluate")
+    return {rec.frame_id: rec.objects() for rec in (reader[i] for i in range(len(reader)))}
+
+
+def evaluate_kitti_shards(
+    shards: str | os.PathLike,
+    pred_dir: str | os.PathLike,
+    classes: Sequence[str] | str = DEFAULT_CLASSES,
+    *,
+    dontcare_all_metrics: bool = False,
+) -> KittiEvalResult:
+    """:func:`evaluate_kitti` of the result files in ``pred_dir`` against the labels stored in a KITTI
+    shard set (:func:`read_shard_ground_truth`): the values of :func:`evaluate_kitti_dirs` on the
+    ``label_2`` files the shards were made from."""
+    gt = read_shard_ground_truth(shards)
+    return evaluate_kitti(gt, read_result_files(pred_dir, gt), classes, dontcare_all_metrics=dontcare_all_metrics)
 
 
 def evaluate_kitti_dirs(
