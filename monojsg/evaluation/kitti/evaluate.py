@@ -296,25 +296,26 @@ def read_result_files(pred_dir: str | os.PathLike, ids: Iterable[str]) -> dict[s
     return out
 
 
-#: The shard columns that hold a frame's label_2 objects.
-SHARD_GT_COLUMNS = ("dataset", "obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
+#: The shard columns that hold a frame's labelled objects.
+SHARD_GT_COLUMNS = ("obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
                     "obj_location", "obj_rotation_y")  # fmt: skip
 
 
-def read_shard_ground_truth(shards: str | os.PathLike) -> dict[str, KittiObjects]:
-    """The ground truth a KITTI shard set stores, by frame id: every ``label_2`` object of each frame
-    as ``monojsg preprocess kitti`` read it (DontCare included, float64 as in the file), so that
-    :func:`evaluate_kitti` gives the same values as on the label files. Raises
-    :class:`~monojsg.schema.ShardError` for a shard set that is not KITTI or has no labels (the
-    test split)."""
-    from monojsg.schema import ShardError, ShardReader
+def read_shard_ground_truth(shards: str | os.PathLike, frame_ids: Iterable[str] | None = None) -> dict[str, KittiObjects]:
+    """The labelled objects a shard set stores, as KITTI objects by frame id (every frame, or those of
+    ``frame_ids``). For KITTI these are the ``label_2`` objects as ``monojsg preprocess kitti`` read
+    them (DontCare included, float64 as in the file), so that :func:`evaluate_kitti` gives the values
+    it gives on the label files; for Waymo the camera-frame boxes of ``monojsg preprocess waymo``."""
+    from monojsg.schema import ShardReader
 
     reader = ShardReader(shards, columns=SHARD_GT_COLUMNS)
-    if reader.manifest.dataset != "kitti":
-        raise ShardError(f"{shards}: a {reader.manifest.dataset!r} shard set, not KITTI (monojsg preprocess kitti)")
-    if reader.manifest.config.get("labelled") is False:
-        raise ShardError(f"{shards}: split {reader.manifest.split!r} has no labels (KITTI testing/); nothing to evaluate")
-    return {rec.frame_id: rec.objects() for rec in (reader[i] for i in range(len(reader)))}
+    wanted = None if frame_ids is None else set(frame_ids)
+    out: dict[str, KittiObjects] = {}
+    for i in range(len(reader)):
+        rec = reader[i]
+        if wanted is None or rec.frame_id in wanted:
+            out[rec.frame_id] = rec.objects()
+    return out
 
 
 def evaluate_kitti_shards(
@@ -326,7 +327,15 @@ def evaluate_kitti_shards(
 ) -> KittiEvalResult:
     """:func:`evaluate_kitti` of the result files in ``pred_dir`` against the labels stored in a KITTI
     shard set (:func:`read_shard_ground_truth`): the values of :func:`evaluate_kitti_dirs` on the
-    ``label_2`` files the shards were made from."""
+    ``label_2`` files the shards were made from. Raises :class:`~monojsg.schema.ShardError` for a
+    shard set that is not KITTI or has no labels (the test split)."""
+    from monojsg.schema import Manifest, ShardError
+
+    m = Manifest.read(shards)
+    if m.dataset != "kitti":
+        raise ShardError(f"{shards}: a {m.dataset!r} shard set, not KITTI (monojsg preprocess kitti)")
+    if m.config.get("labelled") is False:
+        raise ShardError(f"{shards}: split {m.split!r} has no labels (KITTI testing/); nothing to evaluate")
     gt = read_shard_ground_truth(shards)
     return evaluate_kitti(gt, read_result_files(pred_dir, gt), classes, dontcare_all_metrics=dontcare_all_metrics)
 
