@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     from tqdm import tqdm
 
-    from monojsg.geometry import DataFormatError, read_kitti_label
+    from monojsg.geometry import DataFormatError, read_kitti_label, result_file_name
     from monojsg.schema import ShardError, ShardReader
     from monojsg.visualization import contact_sheet, export_frame_glb, export_frame_ply, render_frame
     from monojsg.visualization.frames import SHEET_LEGEND, sheet_text_scale
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         rec = reader[i]
         pred = None
         if args.pred_dir:
-            path = Path(args.pred_dir) / f"{rec.frame_id.replace('/', '_')}.txt"
+            path = Path(args.pred_dir) / result_file_name(rec.frame_id)
             try:
                 pred = read_kitti_label(path, with_score=None) if path.exists() else None
             except DataFormatError as exc:

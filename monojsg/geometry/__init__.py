@@ -83,6 +83,7 @@ from .kitti import (
     read_kitti_label,
     read_split_file,
     read_velodyne,
+    result_file_name,
     write_kitti_label,
     write_velodyne,
 )

@@ -195,6 +195,12 @@ def format_kitti_lines(objects: KittiObjects, *, with_score: bool | None = None)
     return out
 
 
+def result_file_name(frame_id: str) -> str:
+    """The name of a frame's KITTI result file: ``<frame_id>.txt``, the ``/`` of a Waymo frame id
+    (``<segment>/<timestamp>``) written as ``_``, so that a run's result files sit in one folder."""
+    return f"{str(frame_id).replace('/', '_')}.txt"
+
+
 def write_kitti_label(path: str | Path, objects: KittiObjects, *, with_score: bool | None = None) -> None:
     """Write ``objects`` to ``path`` atomically (temporary name, then rename)."""
     p = Path(path)

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from monojsg.geometry import KITTI_CLASSES, DataFormatError, KittiObjects, read_kitti_label, read_split_file
+from monojsg.geometry import (
+    KITTI_CLASSES,
+    DataFormatError,
+    KittiObjects,
+    read_kitti_label,
+    read_split_file,
+    result_file_name,
+)
 
 from .engine import (
     _dontcare_ioa,
@@ -290,7 +297,7 @@ def read_result_files(pred_dir: str | os.PathLike, ids: Iterable[str]) -> dict[s
         raise DataFormatError(root, "prediction folder not found")
     out: dict[str, KittiObjects] = {}
     for i in ids:
-        p = root / f"{i}.txt"
+        p = root / result_file_name(i)
         if p.is_file():
             out[i] = read_kitti_label(p, with_score=True)
     return out

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from monojsg.geometry import DataFormatError, KittiObjects, read_kitti_label
+from monojsg.geometry import DataFormatError, KittiObjects, read_kitti_label, result_file_name
 from monojsg.geometry.waymo import detection_level, kitti_boxes_to_waymo
 from monojsg.schema import ShardError, ShardReader
 from monojsg.schema.columns import missing_column_error
@@ -90,7 +90,7 @@ def _types_of(classes, source_types) -> np.ndarray:
 
 
 def _result_path(results_dir: Path, frame_id: str) -> Path | None:
-    for cand in (results_dir / f"{frame_id}.txt", results_dir / f"{frame_id.replace('/', '_')}.txt"):
+    for cand in (results_dir / result_file_name(frame_id), results_dir / f"{frame_id}.txt"):
         if cand.is_file():
             return cand
     return None
