@@ -35,10 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import os
     import sys
-    from pathlib import Path
 
     from monojsg.evaluation.kitti import evaluate_kitti_dirs
     from monojsg.geometry import DataFormatError
@@ -58,10 +55,6 @@ def run(args: argparse.Namespace) -> int:
         print(result.format_report())
     print(result.headline(), end="")
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-        os.replace(tmp, out)
-        print(f"wrote {out}")
+        result.to_json(args.json)
+        print(f"wrote {args.json}")
     return 0

@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.geometry import DataFormatError
     from monojsg.schema import ShardError
 
+    cfg = WaymoEvalConfig.for_mode(args.mode, args.vehicle_iou)
     if bool(args.shards) == bool(args.gt):
         print("error: give either --gt GT --pred PRED or --shards S --results R", file=sys.stderr)
         return 2
@@ -65,15 +66,8 @@ def run(args: argparse.Namespace) -> int:
             if not args.results:
                 print("error: --shards needs --results (the `monojsg infer` output directory)", file=sys.stderr)
                 return 2
-            counts = "top" if args.mode == "let" else "lidar"
-            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=counts)
-            print(
-                f"read {summary.frames} frames: {summary.gt_boxes} GT boxes ({summary.gt_without_points} without "
-                f"{'top-' if counts == 'top' else ''}lidar points, dropped), {summary.pred_boxes} predictions, "
-                f"{summary.missing_result_files} frames without a result file (no detections)"
-            )
-            if summary.skipped_classes:
-                print(f"skipped (class not evaluated): {summary.skipped_classes}")
+            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=cfg.point_counts)
+            print(summary.describe(cfg.point_counts))
             if args.save_tables:
                 write_box_table(f"{args.save_tables}/gt.parquet", gt, "gt")
                 write_box_table(f"{args.save_tables}/pred.parquet", pred, "pred")
@@ -83,10 +77,6 @@ def run(args: argparse.Namespace) -> int:
                 return 2
             gt = read_box_table(args.gt, "gt")
             pred = read_box_table(args.pred, "pred")
-        if args.mode == "3d":
-            cfg = WaymoEvalConfig.detection(0.7 if args.vehicle_iou is None else args.vehicle_iou)
-        else:
-            cfg = WaymoEvalConfig.let(0.5 if args.vehicle_iou is None else args.vehicle_iou)
         result = evaluate_waymo(gt, pred, cfg)
     except (DataFormatError, ShardError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -82,6 +82,19 @@ class KittiEvalResult:
         """Minimum overlaps (bbox, bev, 3d) of a class in an overlap set."""
         return tuple(float(v) for v in MIN_OVERLAPS[cls][OVERLAP_SETS.index(overlap)])  # type: ignore[return-value]
 
+    def to_json(self, path: str | os.PathLike | None = None) -> str:
+        """:meth:`to_dict` as JSON text, also written to ``path`` (atomically) when given."""
+        import json
+
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        if path is not None:
+            p = Path(path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            tmp = p.with_name(p.name + ".tmp")
+            tmp.write_text(text)
+            os.replace(tmp, p)
+        return text
+
     def to_dict(self) -> dict:
         """JSON-ready: ``results[class][overlap set][recall mode][metric][difficulty]`` plus the
         thresholds, counts, flat keys (``Car_3d_moderate_R40_strict``) and the input summary."""

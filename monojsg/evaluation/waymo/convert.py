@@ -110,6 +110,15 @@ class ConversionSummary:
     def skip(self, name: str) -> None:
         self.skipped_classes[name] = self.skipped_classes.get(name, 0) + 1
 
+    def describe(self, point_counts: str = "lidar") -> str:
+        """What was read, as the commands print it."""
+        text = (f"read {self.frames} frames: {self.gt_boxes} GT boxes ({self.gt_without_points} without "
+                f"{'top-' if point_counts == 'top' else ''}lidar points, dropped), {self.pred_boxes} predictions, "
+                f"{self.missing_result_files} frames without a result file (no detections)")  # fmt: skip
+        if self.skipped_classes:
+            text += f"\nskipped (class not evaluated): {self.skipped_classes}"
+        return text
+
 
 def _append(parts: dict[str, list], seg: str, ts: int, types, center, size, heading, **extra) -> None:
     n = len(types)

@@ -93,6 +93,21 @@ class WaymoEvalConfig:
         th["VEHICLE"] = vehicle_iou
         return cls(mode="let", iou_thresholds=th, levels=(2,), **kw)
 
+    @classmethod
+    def for_mode(cls, mode: str, vehicle_iou: float | None = None) -> WaymoEvalConfig:
+        """:meth:`detection` (``"3d"``, vehicle IoU 0.7 by default) or :meth:`let` (``"let"``, 0.5)."""
+        if mode == "3d":
+            return cls.detection(0.7 if vehicle_iou is None else vehicle_iou)
+        if mode == "let":
+            return cls.let(0.5 if vehicle_iou is None else vehicle_iou)
+        raise ValueError(f"mode must be '3d' or 'let', got {mode!r}")
+
+    @property
+    def point_counts(self) -> str:
+        """The GT point counts the protocol reads (:func:`~.convert.load_shards_and_results`): the
+        camera-only LET tool the top lidar's, 3D AP every lidar's."""
+        return "top" if self.mode == "let" else "lidar"
+
     def validate(self) -> None:
         if self.mode not in ("3d", "let"):
             raise ValueError(f"mode must be '3d' or 'let', got {self.mode!r}")
