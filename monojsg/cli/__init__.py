@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
     ("preprocess", "waymo"): "monojsg.cli.preprocess_waymo",
     ("train", None): "monojsg.cli.train",
     ("infer", None): "monojsg.cli.infer",
+    ("test", None): "monojsg.cli.test",
     ("export", None): "monojsg.cli.export",
     ("eval", "kitti"): "monojsg.cli.eval_kitti",
     ("eval", "waymo"): "monojsg.cli.eval_waymo",
@@ -52,7 +53,7 @@ COMMANDS: dict[tuple[str, str | None], str] = {
 #: Commands that read or write datasets or shards, which may live in object stores: they take
 #: ``--storage-options`` (credentials / endpoint for ``s3://``, ``gs://`` URIs; see monojsg.storage).
 STORAGE_COMMANDS = frozenset({
-    ("preprocess", "kitti"), ("preprocess", "waymo"), ("train", None), ("infer", None), ("eval", "waymo"),
+    ("preprocess", "kitti"), ("preprocess", "waymo"), ("train", None), ("infer", None), ("test", None), ("eval", "waymo"),
     ("viz", "noc"), ("viz", "energy"), ("diagnose", "refine"), ("diagnose", "refine-curve"), ("report", None),
     ("bench", "preprocess"), ("bench", "loader"), ("bench", "preprocess-waymo"), ("bench", "report"), ("bench", "train"),
 })

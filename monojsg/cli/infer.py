@@ -57,153 +57,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="torch seed (the NOC noise / dropout draws)")
 
 
-def _peak_rss_mb() -> float:
-    import resource
-    import sys
-
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / (1024.0 * 1024.0) if sys.platform == "darwin" else rss / 1024.0
-
-
 def run(args: argparse.Namespace) -> int:
     import json
     import os
     import sys
-    import time
     from pathlib import Path
 
-    import numpy as np
     import torch
-    from tqdm import tqdm
 
-    from monojsg.datasets import ShardFrames, collate
-    from monojsg.datasets.config import LoaderConfig
-    from monojsg.geometry import write_kitti_label
-    from monojsg.models import build_model
     from monojsg.schema import ShardError
-    from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
+    from monojsg.train.checkpoint import CheckpointError
+    from monojsg.train.inference import format_summary, infer_shards, load_inference_model
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    torch.manual_seed(args.seed)
+    diagnostics = {key: getattr(args, key) for key in ("noc_source", "noc_noise", "noc_dropout", "box_source")
+                   if getattr(args, key) is not None}  # fmt: skip
     try:
         # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.
-        ckpt, cfg = open_checkpoint(args.checkpoint, args.overrides)
+        net = load_inference_model(args.checkpoint, args.overrides, no_refine=args.no_refine,
+                                   refine_options=diagnostics, device=args.device)  # fmt: skip
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for key in ("noc_source", "noc_noise", "noc_dropout", "box_source"):
-        if getattr(args, key) is not None:
-            setattr(cfg.model.refine, key, getattr(args, key))
-    torch.manual_seed(args.seed)
-    was_refined = cfg.model.refine.enabled
-    if args.no_refine:
-        cfg.model.refine.enabled = False
-    refine = cfg.model.refine.enabled
-    model = build_model(cfg.model)
-    report = load_model_weights(model, ckpt["model"], args.checkpoint)
-    if refine and any(k.startswith("refiner.") for k in report["missing"]):
-        print(f"warning: {args.checkpoint} has no trained refinement weights (stage-1 checkpoint?)", file=sys.stderr)
-    model.to(device).eval()
-
-    try:
-        loader_cfg = LoaderConfig.from_dict(dict(cfg.data.loader))
-        frames = ShardFrames(args.shards, loader_cfg, augment=False)
-    except (ShardError, FileNotFoundError, ValueError) as exc:
-        print(f"error: {args.shards}: {exc}", file=sys.stderr)
-        return 2
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ids = frames.frame_ids
-    todo = list(range(len(ids) if args.max_frames is None else min(args.max_frames, len(ids))))
-    if args.resume:
-        todo = [i for i in todo if not (out_dir / f"{ids[i]}.txt").is_file()]
-
+    cfg = net.cfg
     depth_rep = None
     if args.depth_report:
-        if not refine:
+        if not net.refine:
             print("error: --depth-report needs the refinement (a stage-2 checkpoint, without --no-refine)", file=sys.stderr)
             return 2
         from monojsg.models.refine_eval import DepthReport
 
         depth_rep = DepthReport(cfg.model.refine.num_candidates, cfg.model.classes, args.match_iou)
-
-    times_ms: list[float] = []
-    data_s = 0.0
-    n_written = n_objects = 0
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    bar = tqdm(total=len(todo), unit="img", disable=args.no_progress, desc="infer")
-    t_start = time.perf_counter()
-    for bi, start in enumerate(range(0, len(todo), args.batch_size)):
-        t0 = time.perf_counter()
-        try:
-            batch = collate([frames[i] for i in todo[start : start + args.batch_size]])
-        except ShardError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
-        data_s += time.perf_counter() - t0
-        with torch.no_grad():
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            t1 = time.perf_counter()
-            try:
-                outputs = model(batch)
-            except KeyError as exc:  # e.g. noc_source=lidar on shards without lidar NOC
-                print(f"error: {args.shards}: {exc.args[0]}", file=sys.stderr)
-                return 2
-            dets = model.predict(batch, outputs)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            dt = time.perf_counter() - t1
-        if depth_rep is not None:
-            try:
-                depth_rep.update(outputs, batch)
-            except KeyError as exc:
-                print(f"error: {args.shards}: {exc.args[0]}", file=sys.stderr)
-                return 2
-        if bi >= args.warmup:
-            times_ms += [1000.0 * dt / len(dets)] * len(dets)
-        for fid, objs in zip(batch["frame_id"], dets):
-            write_kitti_label(out_dir / f"{fid}.txt", objs, with_score=True)
-            n_written += 1
-            n_objects += len(objs)
-        bar.update(len(dets))
-        bar.set_postfix(ms=f"{1000.0 * dt / len(dets):.0f}")
-    bar.close()
-    wall = time.perf_counter() - t_start
-    t = np.asarray(times_ms) if times_ms else np.zeros(0)
-    summary = {
-        "checkpoint": str(args.checkpoint),
-        "shards": str(args.shards),
-        "refine": refine,
-        "checkpoint_has_refinement": was_refined,
-        "constraint": cfg.model.refine.constraint if refine else None,
-        "top_k": cfg.model.refine.top_k if refine else None,
-        "noc_source": cfg.model.refine.noc_source if refine else None,
-        "noc_noise": cfg.model.refine.noc_noise if refine else None,
-        "noc_dropout": cfg.model.refine.noc_dropout if refine else None,
-        "box_source": cfg.model.refine.box_source if refine else None,
-        "frames": n_written,
-        "objects": n_objects,
-        "device": str(device),
-        "threads": torch.get_num_threads(),
-        "batch_size": args.batch_size,
-        "input_size": list(loader_cfg.input_size),
-        "model_ms_mean": float(t.mean()) if t.size else None,
-        "model_ms_median": float(np.median(t)) if t.size else None,
-        "model_ms_p95": float(np.percentile(t, 95)) if t.size else None,
-        "timed_frames": int(t.size),
-        "data_s": data_s,
-        "wall_s": wall,
-        "frames_per_s": n_written / wall if wall > 0 else None,
-        "peak_rss_mb": _peak_rss_mb(),
-        "peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
-    }
-    tmp = out_dir / ".timing.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out_dir / "timing.json")
+    try:
+        summary = infer_shards(net, args.shards, args.out_dir, batch_size=args.batch_size, max_frames=args.max_frames,
+                               warmup=args.warmup, resume=args.resume, progress=not args.no_progress,
+                               on_batch=None if depth_rep is None else depth_rep.update)  # fmt: skip
+    except KeyError as exc:  # e.g. noc_source=lidar on shards without lidar NOC, or a depth report without labels
+        print(f"error: {args.shards}: {exc.args[0]}", file=sys.stderr)
+        return 2
+    except (ShardError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {args.shards}: {exc}", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out_dir)
     if depth_rep is not None:
         from monojsg.models.refine_eval import format_depth_report
 
@@ -216,9 +113,5 @@ def run(args: argparse.Namespace) -> int:
         tmp.write_text(json.dumps(rep, indent=2))
         os.replace(tmp, out_dir / "depth_report.json")
         print(format_depth_report(rep))
-    ms = f"{summary['model_ms_mean']:.1f} ms/img (median {summary['model_ms_median']:.1f})" if t.size else "n/a"
-    print(
-        f"infer: {n_written} frames, {n_objects} objects → {out_dir}  | refine={'on' if refine else 'off'}"
-        f"  model {ms} on {device} ({summary['threads']} threads)  | peak RSS {summary['peak_rss_mb']:.0f} MB"
-    )
+    print(format_summary(summary, out_dir))
     return 0
