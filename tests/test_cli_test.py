@@ -101,3 +101,30 @@ def test_test_split_shards_and_errors(kitti_run, tmp_path, capsys):
     other.write_text(yaml.safe_dump({"_base_": str(cfg_path), "model": {"heads": {"head_conv": 16}}}))
     assert main(["test", str(other), str(ckpt), "--no-progress"]) == 2
     assert "does not fit the config's model" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:segment pvps_data_one_frame:UserWarning")  # the sample has no range images
+def test_test_on_waymo_shards_is_eval_waymo(waymo_sample_root, tmp_path, capsys):
+    """The real v1 frame: `test` evaluates with the official-GT path, the table of `eval waymo --shards`."""
+    shards = tmp_path / "waymo"
+    assert main(["preprocess", "waymo", "--format", "v1", "--root-path", str(waymo_sample_root / "v1"),
+                 "--out-dir", str(shards), "--no-progress"]) == 0  # fmt: skip
+    cfg_path = tmp_path / "w.yaml"
+    cfg_path.write_text(yaml.safe_dump({"_base_": str(files("monojsg") / "configs" / "waymo.yaml"), **SMALL,
+                                        "data": {**SMALL["data"], "val_shards": str(shards)}}))  # fmt: skip
+    cfg = load_config(cfg_path)
+    torch.manual_seed(0)
+    ckpt = tmp_path / "last.pt"
+    save_checkpoint(ckpt, {"iteration": 0, "epoch": 0, "model": build_model(cfg.model).state_dict(),
+                           "config": to_dict(cfg)})  # fmt: skip
+    capsys.readouterr()
+    assert main(["test", str(cfg_path), str(ckpt), "--no-progress", "--out-dir", str(tmp_path / "t")]) == 0
+    printed = capsys.readouterr().out
+    results = list((tmp_path / "t" / "results").glob("*.txt"))
+    assert len(results) == 1 and "/" not in results[0].stem and "Waymo 3D detection" in printed
+    assert main(["eval", "waymo", "--shards", str(shards), "--results", str(tmp_path / "t" / "results"),
+                 "--json", str(tmp_path / "ref.json")]) == 0  # fmt: skip
+    ref = capsys.readouterr().out
+    table = printed[printed.index("read 1 frames") :].split("\nwrote")[0]
+    assert table == ref.split("\nwrote")[0].strip() and "8 GT boxes" in table
+    assert json.loads((tmp_path / "t" / "metrics.json").read_text()) == json.loads((tmp_path / "ref.json").read_text())

@@ -3,7 +3,7 @@
 Predictions are ``model.predict`` outputs (original image coordinates), written per frame with the
 shared exporter (:func:`monojsg.geometry.write_kitti_label`) under
 ``<work_dir>/val/iter_XXXXXXX/data/<frame_id>.txt``. Ground truth comes from the trainer's
-``val_gt`` or from the val shards (:class:`monojsg.schema.ShardReader`). Metrics come from
+``val_gt`` or from the val shards (:func:`monojsg.evaluation.kitti.read_shard_ground_truth`). Metrics come from
 ``monojsg.evaluation.kitti.evaluate_kitti``; the headline numbers are flattened to
 ``val/<key>`` scalars in the logs (AP|R40, percent).
 """
@@ -11,29 +11,12 @@ shared exporter (:func:`monojsg.geometry.write_kitti_label`) under
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from monojsg.geometry import KittiObjects, write_kitti_label
-
-
-def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = None) -> dict[str, KittiObjects]:
-    """Per-frame GT objects (every labelled class, original image coordinates) from a shard directory."""
-    from monojsg.schema import ShardReader
-
-    cols = ["frame_id", "obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
-            "obj_location", "obj_rotation_y"]  # fmt: skip
-    reader = ShardReader(root, columns=cols)
-    wanted = None if frame_ids is None else set(frame_ids)
-    out: dict[str, KittiObjects] = {}
-    for i in range(len(reader)):
-        r = reader[i]
-        if wanted is not None and r.frame_id not in wanted:
-            continue
-        out[r.frame_id] = r.objects()
-    return out
+from monojsg.evaluation.kitti import read_shard_ground_truth
+from monojsg.geometry import KittiObjects, result_file_name, write_kitti_label
 
 
 def predict_loader(model, loader, device: torch.device, max_frames: int | None = None) -> dict[str, KittiObjects]:
@@ -74,11 +57,11 @@ def run_validation(trainer, loader) -> dict[str, Any]:
     out_dir = trainer.work_dir / "val" / f"iter_{trainer.iteration:07d}" / "data"
     out_dir.mkdir(parents=True, exist_ok=True)
     for fid, d in dets.items():
-        write_kitti_label(out_dir / f"{fid}.txt", d, with_score=True)
+        write_kitti_label(out_dir / result_file_name(fid), d, with_score=True)
     metrics: dict[str, Any] = {"frames": len(dets), "detections": int(sum(len(d) for d in dets.values()))}
     gt = trainer.val_gt
     if gt is None and trainer.cfg.data.val_shards:
-        gt = ground_truth_from_shards(trainer.cfg.data.val_shards)
+        gt = read_shard_ground_truth(trainer.cfg.data.val_shards)
         trainer.val_gt = gt
     if gt:
         gt = {k: v for k, v in gt.items() if k in dets}

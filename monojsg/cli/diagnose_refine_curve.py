@@ -140,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from monojsg.cli.train import resolve_config_path
+    from monojsg.evaluation.kitti import read_shard_ground_truth
     from monojsg.models import build_model
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_checkpoint, load_model_weights
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.train.data import build_loader
     from monojsg.train.distributed import DistInfo
     from monojsg.train.trainer import Trainer
-    from monojsg.train.validation import evaluate_refinement, ground_truth_from_shards
+    from monojsg.train.validation import evaluate_refinement
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -208,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
             cfg.data.val_shards = val_shards
             loader = build_loader(cfg, "val", DistInfo())
             if gt is None:
-                gt = ground_truth_from_shards(val_shards)
+                gt = read_shard_ground_truth(val_shards)
             torch.manual_seed(args.seed)  # the evaluation's NOC noise draws
             res = evaluate_refinement(model, loader, torch.device("cpu"), cfg.model.classes, gt,
                                       max_frames=args.max_val_frames)  # fmt: skip
