@@ -2,7 +2,8 @@
 
 - :class:`LoaderConfig`: input size, target resolution, object filters, augmentation switches.
 - :class:`TargetBuilder`: one :class:`monojsg.schema.FrameRecord` → one sample of the batch contract.
-- :mod:`~monojsg.datasets.plan`: the epoch's topology-free global sequence and its rank / worker split.
+- :mod:`~monojsg.datasets.plan`: the epoch's canonical partitions, their global sequence, and which
+  process (rank × worker) owns which partition.
 - :class:`ShardStream`: ``IterableDataset`` over row groups, local or remote (:class:`ShardSource`,
   :class:`ShardCache`); :class:`ShardFrames`: map-style access for evaluation and visualisation.
 - :func:`collate` (:mod:`~monojsg.datasets.transport`), :class:`ShardLoader` (exact mid-epoch
@@ -31,13 +32,16 @@ from .config import (
 from .dataset import ShardFrames, ShardStream
 from .loader import ShardLoader, build_loader
 from .plan import (
+    EpochPlan,
+    Topology,
+    consumed,
     distinct_per_batch,
+    epoch_plan,
     epoch_sequence,
     max_open,
-    position_after,
-    rank_batches,
     rank_correlation,
-    worker_batches,
+    rank_schedule,
+    worker_positions,
 )
 from .source import ShardSource
 from .targets import (

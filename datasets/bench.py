@@ -20,6 +20,12 @@ main process plus its workers (sampled every 50 ms; shared pages are counted in 
 the figure is an upper bound). The dataset is grown by listing the shards several times in a
 temporary manifest (:func:`monojsg.datasets.testing.repeated_manifest`) to show that memory does
 not grow with its size.
+
+Read amplification (:func:`amplification_plan`, :func:`amplification_run`): bytes read and rows
+decoded per delivered sample, per process and in total, for ``W`` ranks × ``n`` workers — from the
+plan for any topology, and from the readers' own counters (``ShardStream.read_counters``) for an
+epoch actually read, rank after rank; beside it the previous loader's way (one sequence dealt batch
+by batch to every process) on the same shards.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from monojsg.schema import FrameRecord, Manifest
 from .config import LoaderConfig, StreamConfig
 from .dataset import ShardStream
 from .loader import ShardLoader
-from .plan import distinct_per_batch, epoch_sequence, max_open, positions, rank_correlation, worker_batches
+from .plan import Topology, distinct_per_batch, epoch_plan, max_open, rank_correlation, worker_positions, zero_offsets
 from .targets import LOADER_COLUMNS, TargetBuilder, decode_image, finish_batch, fit_scale, pad_image, resize_image
 from .testing import CountingProxy, repeated_manifest, write_segment_shards
 from .transport import collate
@@ -289,25 +295,133 @@ def shuffle_quality(batches: list[list[str]], frame_index: dict[str, int], segme
             "abs_rank_correlation": round(float(np.mean(corr)) if corr else 0.0, 3), "batches": len(full)}
 
 
-def shuffle_table(manifest: Manifest, source: ShardStream, batch_size: int, lanes=(1, 2, 4, 8, 16),
-                  blocks=(0, 16, 64), epochs: int = 3) -> list[dict[str, Any]]:
-    """Shuffle quality of the global sequence for several ``(shuffle_row_groups, shuffle_buffer)``.
+def partition_table(ds: ShardStream, segment_of: np.ndarray, batch_size: int, processes: int,
+                    per_process=(1, 2, 4, 8, 16), blocks=(0, 16), epochs: int = 3) -> list[dict[str, Any]]:
+    """Mixing and memory of ``processes`` reading processes for ``M`` partitions each (``C = M × processes``)
+    and block shuffles ``B``, from the plan alone (the loader emits exactly that; ``tests/test_datasets_elastic.py``).
 
-    From the plan alone (the loader emits exactly that sequence; ``tests/test_datasets_elastic.py``):
-    the figures behind the defaults.
+    Per process: distinct segments per batch, the most row groups it holds at once (``max_open``) and
+    |Spearman ρ| of its emission vs storage order; means over processes and ``epochs`` epochs (held: max).
     """
-    seg = _segments(manifest)[np.repeat(source._rg_shard, source._rg_rows)]
+    rg_of = ds.frame_row_group()
+    mb = row_group_memory(ds)["row_group_mb"]
+    topo = Topology(1, processes, batch_size, True, False)
     out = []
-    for m in lanes:
+    for m in per_process:
         for b in blocks:
-            d, c = [], []
+            d, held, c = [], [], []
             for e in range(epochs):
-                seq = epoch_sequence(source._rg_shard, source._rg_rows, 0, e, True, m, b)
-                d.append(distinct_per_batch(seg[seq], batch_size))
-                c.append(abs(rank_correlation(seq)))
-            out.append({"shuffle_row_groups": m, "shuffle_buffer": b, "distinct_segments_per_batch": round(float(np.mean(d)), 2),
-                        "abs_rank_correlation": round(float(np.mean(c)), 3)})
+                plan = epoch_plan(ds._rg_shard, ds._rg_rows, 0, e, True, m * topo.processes, b)
+                for w in range(topo.workers):
+                    fr = plan.sequence[worker_positions(plan, zero_offsets(plan), topo, 0, w)]
+                    d.append(distinct_per_batch(segment_of[fr], batch_size))
+                    held.append(max_open(rg_of[fr]))
+                    c.append(abs(rank_correlation(fr)))
+            out.append({"partitions_per_process": m, "canonical_partitions": m * topo.processes, "shuffle_buffer": b,
+                        "distinct_segments_per_batch": round(float(np.mean(d)), 2), "row_groups_held": int(max(held)),
+                        "held_mb": round(max(held) * mb, 1), "abs_rank_correlation": round(float(np.mean(c)), 3)})
     return out
+
+
+def _amplification(per: list[dict[str, Any]], frame_bytes: float) -> dict[str, Any]:
+    """Totals of per-process read counts: bytes read and rows decoded per delivered sample (× the shards' own)."""
+    samples = sum(p["samples"] for p in per)
+    total = {k: sum(p[k] for p in per) for k in ("samples", "row_groups", "rows_decoded", "bytes_read")}
+    for p in per:
+        n = max(1, p["samples"])
+        p["bytes_x"] = round(p["bytes_read"] / n / frame_bytes, 3) if frame_bytes else None
+        p["rows_x"] = round(p["rows_decoded"] / n, 3)
+    n = max(1, samples)
+    return {**total, "bytes_per_sample": round(total["bytes_read"] / n), "frame_bytes": round(frame_bytes),
+            "bytes_x": round(total["bytes_read"] / n / frame_bytes, 3) if frame_bytes else None,
+            "rows_x": round(total["rows_decoded"] / n, 3)}
+
+
+def amplification_plan(ds: ShardStream, world: int, workers: int, batch_size: int, segment_of: np.ndarray,
+                       partitions: int = 0, epoch: int = 0) -> dict[str, Any]:
+    """Read amplification of ``world`` ranks × ``workers`` workers from the plan: what each process reads
+    (every row group it has a row in, whole, the loader's columns) against what it delivers.
+
+    ``partitions``: the canonical count (0: ``shuffle_row_groups × world × workers``, the loader's choice).
+    Also the previous loader's way on the same shards: its ``shuffle_row_groups``-lane sequence dealt to
+    the processes batch by batch (step ``s``: rank ``r`` takes the ``r``-th ``b`` positions, worker ``s mod n``).
+    """
+    topo = Topology(world, workers, batch_size, True, world > 1)
+    C = int(partitions) or ds.stream.shuffle_row_groups * topo.processes
+    rg_of, rg_rows, rg_bytes = ds.frame_row_group(), ds._rg_rows, ds.row_group_bytes()
+    frame_bytes = rg_bytes.sum() / max(1, ds.num_frames)
+    plan = epoch_plan(ds._rg_shard, rg_rows, ds.seed, epoch, True, C, ds.stream.shuffle_buffer)
+    per, d, held = [], [], []
+    for r in range(world):
+        for w in range(topo.workers):
+            fr = plan.sequence[worker_positions(plan, zero_offsets(plan), topo, r, w)]
+            g = np.unique(rg_of[fr])
+            per.append({"rank": r, "worker": w, "samples": len(fr), "row_groups": len(g),
+                        "rows_decoded": int(rg_rows[g].sum()), "bytes_read": int(rg_bytes[g].sum())})
+            d.append(distinct_per_batch(segment_of[fr], batch_size))
+            held.append(max_open(rg_of[fr]))
+    out = {"world_size": world, "workers": topo.workers, "canonical_partitions": C, "per_process": per,
+           **_amplification(per, frame_bytes), "distinct_segments_per_batch": round(float(np.mean(d)), 2),
+           "row_groups_held_per_process": int(max(held))}
+    old = epoch_plan(ds._rg_shard, rg_rows, ds.seed, epoch, True, ds.stream.shuffle_row_groups, ds.stream.shuffle_buffer).sequence
+    steps = len(old) // (world * batch_size)
+    pos = np.arange(steps * world * batch_size)
+    proc = ((pos % (world * batch_size)) // batch_size) * topo.workers + (pos // (world * batch_size)) % topo.workers
+    dealt = []
+    for p in range(topo.processes):
+        g = np.unique(rg_of[old[pos[proc == p]]])
+        dealt.append({"samples": int((proc == p).sum()), "row_groups": len(g), "rows_decoded": int(rg_rows[g].sum()),
+                      "bytes_read": int(rg_bytes[g].sum())})
+    out["previous_loader"] = {k: v for k, v in _amplification(dealt, frame_bytes).items() if k in ("bytes_x", "rows_x")}
+    return out
+
+
+def amplification_run(shard_dir: str | Path, cfg: LoaderConfig, world: int, workers: int, batch_size: int,
+                      stream: StreamConfig, partitions: int = 0, epoch: int = 0) -> dict[str, Any]:
+    """Read amplification of one epoch actually read by ``world`` ranks × ``workers`` workers (rank after
+    rank), from the readers' own counters: row groups, rows decoded and bytes read through the file."""
+    C = int(partitions) or stream.shuffle_row_groups * world * max(1, workers)
+    sc = StreamConfig(**{**stream.to_dict(), "canonical_partitions": C, "persistent_workers": False})
+    per, frame_bytes = [], 0.0
+    for r in range(world):
+        ds = ShardStream(shard_dir, cfg, shuffle=True, seed=0, transform=DecodeOnly(cfg), rank=r, world_size=world,
+                         normalize=False, stream=sc)
+        loader = ShardLoader(ds, batch_size=batch_size, num_workers=workers, drop_last=True, normalize=False,
+                             persistent_workers=False, collate_fn=default_collate)
+        loader.set_epoch(epoch)
+        delivered = sum(len(b["frame_id"]) for b in loader)
+        counts = ds.read_counters(workers)
+        if sum(c["samples"] for c in counts) != delivered:
+            raise RuntimeError(f"rank {r}: the workers counted {sum(c['samples'] for c in counts)} samples, "
+                               f"the loader delivered {delivered}")
+        per += [{"rank": r, "worker": w, **c} for w, c in enumerate(counts)]
+        frame_bytes = ds.row_group_bytes().sum() / max(1, ds.num_frames)
+    return {"world_size": world, "workers": max(1, workers), "canonical_partitions": C, "per_process": per,
+            **_amplification(per, frame_bytes)}
+
+
+def _log_amplification(a: dict[str, Any], how: str, log: Callable[[str], None], batch_size: int) -> None:
+    log(f"read amplification, {a['world_size']} rank(s) x {a['workers']} worker(s), C = {a['canonical_partitions']} "
+        f"partitions ({how}):")
+    if len(a["per_process"]) <= 8:
+        for p in a["per_process"]:
+            log(f"  rank {p['rank']} worker {p['worker']}: {p['samples']} samples, {p['row_groups']} row groups, "
+                f"{p['rows_decoded']} rows decoded ({p['rows_x']} per sample), {p['bytes_read'] / 1e6:.2f} MB read "
+                f"({p['bytes_x']} x the shards' bytes per sample)")
+    else:
+        bx = [p["bytes_x"] for p in a["per_process"]]
+        log(f"  {len(bx)} processes: bytes per sample {min(bx)}-{max(bx)} x the shards', rows decoded per sample "
+            f"{min(p['rows_x'] for p in a['per_process'])}-{max(p['rows_x'] for p in a['per_process'])}")
+    log(f"  total: {a['samples']} samples delivered, {a['row_groups']} row groups read, {a['bytes_per_sample'] / 1e3:.1f} kB "
+        f"read per delivered sample = {a['bytes_x']} x the shards' {a['frame_bytes'] / 1e3:.1f} kB per frame; "
+        f"{a['rows_x']} rows decoded per delivered sample")
+    if "distinct_segments_per_batch" in a:
+        log(f"  mixing: {a['distinct_segments_per_batch']} distinct segments per batch of {batch_size}; a process holds "
+            f"at most {a['row_groups_held_per_process']} row groups")
+    if "previous_loader" in a:
+        pl = a["previous_loader"]
+        log(f"  previous loader (one sequence dealt batch by batch to every process): {pl['bytes_x']} x bytes, "
+            f"{pl['rows_x']} rows decoded per sample")
 
 
 def _segments(manifest: Manifest) -> np.ndarray:
@@ -348,9 +462,18 @@ def bench_loader(
     synthetic_segments: int = 0,
     segment_frames: int = 48,
     local_s3: bool = False,
+    latency_ms: float = 0.0,
+    simulate_ranks: int = 0,
+    run_max_processes: int = 4,
+    amplification_only: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Run the phases and return their figures (see the module docstring)."""
+    """Run the phases and return their figures (see the module docstring).
+
+    ``latency_ms``: added to every request of the local S3 server (``local_s3``). ``simulate_ranks``:
+    also the read amplification of that many ranks × ``workers`` (from the plan; read for real when
+    ``ranks × workers ≤ run_max_processes``). ``amplification_only``: stop after the amplification.
+    """
     torch.set_num_threads(1)
     # Workers are not kept across epochs here: the phases take turns, and idle workers of the other
     # phases would count in each phase's RSS.
@@ -363,12 +486,34 @@ def bench_loader(
             cfg = cfg or LoaderConfig(input_size=(192, 640))
         if shard_dir is None:
             raise ValueError("give a shard directory or synthetic_segments")
+        opts = {"latency_ms": latency_ms, "simulate_ranks": simulate_ranks, "run_max_processes": run_max_processes,
+                "amplification_only": amplification_only}
         return _bench(Path(shard_dir), Path(tmp), workers, batch_size, seconds, kitti_root, cfg, repeat, grow, rounds,
-                      cpu_samples, stream, local_s3, log)
+                      cpu_samples, stream, local_s3, log, **opts)
+
+
+def _amplification_section(base: Path, cfg: LoaderConfig, ds: ShardStream, segment_of: np.ndarray, workers: int,
+                           batch_size: int, stream: StreamConfig, simulate_ranks: int, run_max_processes: int,
+                           log: Callable[[str], None]) -> dict[str, Any]:
+    """The bench's own topology (1 rank × ``workers``) read for real and planned; ``simulate_ranks`` × ``workers``
+    planned (and read for real when small enough)."""
+    C = stream.canonical_partitions
+    out: dict[str, Any] = {}
+    cases = [(1, workers)] + ([(simulate_ranks, workers)] if simulate_ranks and simulate_ranks > 1 else [])
+    for world, n in cases:
+        key = f"{world}x{max(1, n)}"
+        plan = amplification_plan(ds, world, n, batch_size, segment_of, C)
+        out[f"plan_{key}"] = plan
+        _log_amplification(plan, "planned", log, batch_size)
+        if world * max(1, n) <= run_max_processes:
+            run = amplification_run(base, cfg, world, n, batch_size, stream, C)
+            out[f"run_{key}"] = run
+            _log_amplification(run, "read for real, rank after rank: the readers' counters", log, batch_size)
+    return out
 
 
 def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat, grow, rounds, cpu_samples, stream,
-           local_s3, log) -> dict[str, Any]:
+           local_s3, log, latency_ms=0.0, simulate_ranks=0, run_max_processes=4, amplification_only=False) -> dict[str, Any]:
     manifest = Manifest.read(shard_dir)
     if cfg is None:
         cfg = LoaderConfig.waymo() if manifest.dataset == "waymo" else LoaderConfig.kitti()
@@ -389,11 +534,21 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
         "load_avg_start": [round(x, 2) for x in os.getloadavg()],
     }
     base = repeated_manifest(shard_dir, tmp / "base", repeat)
-    big = repeated_manifest(shard_dir, tmp / "big", repeat * grow)
     base_manifest = Manifest.read(base)
     log(f"dataset: {n} frames x{repeat} = {n * repeat} (grown: x{repeat * grow} = {n * repeat * grow}); "
         f"{workers} workers, batch {batch_size}, {seconds:g} s per phase in {rounds} rounds; "
-        f"shuffle_row_groups {stream.shuffle_row_groups}, shuffle_buffer {stream.shuffle_buffer}")
+        f"shuffle_row_groups {stream.shuffle_row_groups} (partitions per process), canonical_partitions "
+        f"{stream.canonical_partitions or 'auto'}, shuffle_buffer {stream.shuffle_buffer}")
+    seg = _segments(base_manifest)[np.repeat(np.arange(len(base_manifest.shards)), [s.num_rows for s in base_manifest.shards])]
+    ds_base = ShardStream(base, cfg, shuffle=True, seed=0, rank=0, world_size=1, normalize=False, stream=stream)
+    ds_base.configure(batch_size, True, workers)
+    result["amplification"] = _amplification_section(base, cfg, ds_base, seg, workers, batch_size, stream,
+                                                     simulate_ranks, run_max_processes, log)  # fmt: skip
+    if amplification_only:
+        result["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+        log(f"load average {result['load_avg_start']} -> {result['load_avg_end']} on {os.cpu_count()} CPUs")
+        return result
+    big = repeated_manifest(shard_dir, tmp / "big", repeat * grow)
     pipelines: dict[str, Callable[[], Iterable[Any]]] = {}
     pipelines["decode_only"], _ = _stream_batches(base, cfg, workers, batch_size, DecodeOnly(cfg), stream=stream)
     pipelines["loader"], _ = _stream_batches(base, cfg, workers, batch_size, stream=stream)
@@ -409,31 +564,30 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
         pipelines["online"] = lambda: _normalized(ol, cfg)
     else:
         log(f"online pipeline skipped: no KITTI tree (give --kitti-root; manifest root_path={root!r})")
-    ds_base = pipelines["loader"].loader.dataset
     result["row_group_memory"] = mem = row_group_memory(ds_base)
     log(f"row group in memory (loader columns, uncompressed): {mem['row_group_mb']} MB = "
         f"{mem['frames_per_row_group']} frames x {mem['frame_mb']} MB; a worker holds about "
-        f"shuffle_row_groups + read_ahead = {stream.shuffle_row_groups + stream.read_ahead} of them")
-    rg_of = np.repeat(np.arange(len(ds_base._rg_rows)), ds_base._rg_rows)
-    seq = ds_base.sequence(0)
-    held = [max_open(rg_of[seq[positions(worker_batches(ds_base.batches(0), w, max(1, workers)))]])
-            for w in range(max(1, workers))]  # fmt: skip
-    result["row_groups_held_per_worker"] = max(held)
-    log(f"row groups a worker holds at once (plan, epoch 0): at most {max(held)} "
-        f"(shuffle_row_groups {stream.shuffle_row_groups}, + read_ahead {stream.read_ahead} in flight)")
-    result["shuffle_table"] = table = shuffle_table(base_manifest, ds_base, batch_size)
-    log("shuffle quality of the global sequence (plan): M = shuffle_row_groups, B = shuffle_buffer")
+        f"C / processes + read_ahead = {ds_base.partitions // ds_base.topology().processes + stream.read_ahead} of them")
+    held = result["amplification"][f"plan_1x{max(1, workers)}"]["row_groups_held_per_process"]
+    result["row_groups_held_per_worker"] = held
+    log(f"row groups a worker holds at once (plan, epoch 0): at most {held} "
+        f"(C = {ds_base.partitions} partitions over {ds_base.topology().processes} processes, + read_ahead "
+        f"{stream.read_ahead} in flight)")
+    result["partition_table"] = table = partition_table(ds_base, seg, batch_size, workers)
+    log(f"mixing and memory per process (plan, {max(1, workers)} processes): M = partitions per process, C = canonical "
+        "partitions, B = shuffle_buffer")
     for row in table:
-        log(f"  M {row['shuffle_row_groups']:3d}  B {row['shuffle_buffer']:3d}: {row['distinct_segments_per_batch']:5.2f} "
-            f"distinct segments / batch of {batch_size}, |rank corr| {row['abs_rank_correlation']:.3f}")
+        log(f"  M {row['partitions_per_process']:3d} (C {row['canonical_partitions']:4d})  B {row['shuffle_buffer']:3d}: "
+            f"{row['distinct_segments_per_batch']:5.2f} distinct segments / batch of {batch_size}, holds "
+            f"{row['row_groups_held']:3d} row groups ({row['held_mb']} MB), |rank corr| {row['abs_rank_correlation']:.3f}")
     emitted: list[list[str]] = []
     with contextlib.ExitStack() as stack:
         remote = None
         if local_s3:
-            remote = stack.enter_context(_RemoteShards(base, shard_dir, tmp, log))
+            remote = stack.enter_context(_RemoteShards(base, shard_dir, tmp, log, latency_ms))
             rstream = StreamConfig(**{**stream.to_dict(), "cache_dir": str(tmp / "cache"),
                                       "cache_bytes": max(4 * remote.total_bytes, 1 << 20)})  # fmt: skip
-            result["remote"] = remote.cold_epochs(cfg, workers, batch_size, stream, rstream)
+            result["remote"] = remote.cold_epochs(cfg, workers, batch_size, stream, rstream, base)
             pipelines["remote_warm"], _ = _stream_batches(remote.uri, cfg, workers, batch_size, normalize=False, stream=rstream)
         raw: dict[str, list[dict[str, Any]]] = {k: [] for k in pipelines}
         for r in range(rounds):
@@ -451,7 +605,6 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
         log(_fmt(labels[k], p))
     result["phases"] = phases
     frame_index = {f: i for i, f in enumerate(f for s in base_manifest.shards for f in s.frame_ids)}
-    seg = _segments(base_manifest)[np.repeat(np.arange(len(base_manifest.shards)), [s.num_rows for s in base_manifest.shards])]
     result["shuffle"] = sq = shuffle_quality(emitted, frame_index, seg, batch_size, epoch_frames)
     log(f"shuffle quality as emitted (loader, uint8 phase, {sq['batches']} batches): {sq['distinct_segments_per_batch']} "
         f"distinct segments per batch of {batch_size} ({len(set(seg.tolist()))} segments), |rank correlation| emission vs "
@@ -491,8 +644,9 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
             f"samples/s = {rem['warm_vs_local']} x local (uint8 path); first epoch with a cold cache read "
             f"{rem['cold_cache']['bytes'] / 1e6:.2f} MB = {rem['cold_cache']['vs_total']} x the shards' "
             f"{rem['total_bytes'] / 1e6:.2f} MB (construction included); without a cache "
-            f"{rem['no_cache']['vs_listed']} x the bytes the manifest lists ({workers} workers read the row groups they need); "
-            f"{rem['bytes_during_warm_phases']} B over the wire while warm")
+            f"{rem['no_cache']['vs_listed']} x the bytes the manifest lists (each row group read by one of the {workers} "
+            f"workers); {rem['bytes_during_warm_phases']} B over the wire while warm; first epoch from the cold bucket "
+            f"({rem['latency_ms']:g} ms per request) at {rem['cold_vs_local']} x the local first epoch")
     log(f"loader / decode-only = {result['loader_vs_decode_only']} (uint8 GPU path: {result['loader_uint8_vs_decode_only']})"
         + (f"; loader / online = {result['loader_vs_online']} (uint8: {result['loader_uint8_vs_online']}; "
            f"ceiling, decode-only / online = {result['decode_only_vs_online']})" if "loader_vs_online" in result else "")
@@ -502,17 +656,17 @@ def _bench(shard_dir, tmp, workers, batch_size, seconds, kitti_root, cfg, repeat
 
 
 class _RemoteShards:
-    """The bench's shards on a local S3-compatible server behind a :class:`CountingProxy`."""
+    """The bench's shards on a local S3-compatible server (``latency_ms`` per request) behind a :class:`CountingProxy`."""
 
-    def __init__(self, base: Path, shard_dir: Path, tmp: Path, log: Callable[[str], None]) -> None:
-        self.base, self.shard_dir, self.tmp, self.log = base, shard_dir, tmp, log
+    def __init__(self, base: Path, shard_dir: Path, tmp: Path, log: Callable[[str], None], latency_ms: float = 0.0) -> None:
+        self.base, self.shard_dir, self.tmp, self.log, self.latency_ms = base, shard_dir, tmp, log, float(latency_ms)
 
     def __enter__(self) -> _RemoteShards:
         from monojsg import storage
         from monojsg.testing import LocalS3Server, patched_env
 
         self._stack = contextlib.ExitStack()
-        self.server = self._stack.enter_context(LocalS3Server())
+        self.server = self._stack.enter_context(LocalS3Server(latency_ms=self.latency_ms))
         RssSampler.exclude = {self.server._proc.pid} if self.server._proc is not None else set()
         self.proxy = self._stack.enter_context(CountingProxy("127.0.0.1", self.server.port))
         self._stack.enter_context(patched_env({**self.server.env(), "AWS_ENDPOINT_URL": self.proxy.endpoint}))
@@ -528,26 +682,32 @@ class _RemoteShards:
         self.total_bytes = sum(p.stat().st_size for p in files.values())
         self.listed_bytes = sum(Path(s).stat().st_size for s in Manifest.read(self.base).shard_paths(self.base))
         self.log(f"remote: {len(files)} shard files ({self.total_bytes / 1e6:.2f} MB) on a local S3 server "
-                 f"({self.server.endpoint}), read through a byte-counting proxy")
+                 f"({self.server.endpoint}, {self.latency_ms:g} ms added to every request), read through a byte-counting proxy")
         return self
 
-    def cold_epochs(self, cfg, workers, batch_size, stream, rstream) -> dict[str, Any]:
-        """One epoch without a cache, one with a cold cache: bytes over the wire (construction included) and time."""
-        out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes, "listed_bytes": self.listed_bytes}
-        for key, sc in (("no_cache", stream), ("cold_cache", rstream)):
+    def cold_epochs(self, cfg, workers, batch_size, stream, rstream, local: Path) -> dict[str, Any]:
+        """First epochs, each from construction on (fresh loader and workers): the local shards, then the
+        bucket with a cold cache, then without a cache — samples/s, and bytes over the wire."""
+        out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes, "listed_bytes": self.listed_bytes,
+                               "latency_ms": self.latency_ms}
+        for key, root, sc in (("local", local, stream), ("cold_cache", self.uri, rstream), ("no_cache", self.uri, stream)):
             self.proxy.reset()
             t = time.perf_counter()
-            batches, _ = _stream_batches(self.uri, cfg, workers, batch_size, normalize=False,
+            batches, _ = _stream_batches(root, cfg, workers, batch_size, normalize=False,
                                          stream=StreamConfig(**{**sc.to_dict(), "persistent_workers": False}))
             samples = sum(len(b["frame_id"]) for b in batches())
             dt = time.perf_counter() - t
             out[key] = {"bytes": self.proxy.bytes_down, "vs_total": round(self.proxy.bytes_down / self.total_bytes, 3),
-                        "vs_listed": round(self.proxy.bytes_down / self.listed_bytes, 3),
-                        "samples": samples, "seconds": round(dt, 2), "requests": self.proxy.connections}
-            self.log(f"  remote first epoch, {key.replace('_', ' ')}: {samples} samples in {dt:.1f} s, "
-                     f"{self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shard files"
-                     + (f" ({out[key]['vs_listed']} x the {self.listed_bytes / 1e6:.1f} MB the manifest lists)"
-                        if self.listed_bytes != self.total_bytes else ""))
+                        "vs_listed": round(self.proxy.bytes_down / self.listed_bytes, 3), "samples": samples,
+                        "seconds": round(dt, 2), "samples_per_s": round(samples / dt, 1), "requests": self.proxy.connections}
+            self.log(f"  first epoch, {key.replace('_', ' ')}: {samples} samples in {dt:.1f} s = {samples / dt:.1f} samples/s"
+                     + ("" if key == "local" else
+                        f", {self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shard files"
+                        + (f" ({out[key]['vs_listed']} x the {self.listed_bytes / 1e6:.1f} MB the manifest lists)"
+                           if self.listed_bytes != self.total_bytes else "")))
+        out["cold_vs_local"] = round(out["cold_cache"]["samples_per_s"] / out["local"]["samples_per_s"], 3)
+        self.log(f"  cold bucket ({self.latency_ms:g} ms per request, cache_dir, {rstream.download_ahead} downloads in flight "
+                 f"per worker): first epoch at {out['cold_vs_local']} x the local shards' throughput")
         out["bytes_after_cold"] = self.proxy.bytes_down
         return out
 

@@ -127,12 +127,13 @@ class LoaderConfig:
         return asdict(self)
 
 
-#: Row groups open side by side in the epoch's global sequence (``shuffle_row_groups``, ``M``).
+#: Row groups a reading process holds open side by side (``shuffle_row_groups``, ``M``): the canonical
+#: partition count of a run is ``M × ranks × workers`` of the topology it starts on (unless
+#: ``canonical_partitions`` is set), so each process owns ``M`` partitions and interleaves them.
 #: Chosen by measurement (``monojsg bench loader --synthetic-segments 16`` prints the table): on
-#: Waymo-like shards (16 segments, row groups of 16 consecutive frames) batches of 8 hold 1, 2, 4
-#: distinct segments with M = 1, 2, 4 and 7.8–8.0 with M = 8 (the most a batch of 8 can hold);
-#: M = 16 gives no more (7.4–8.0: 16 lanes cannot always hold 16 different segments near the end of
-#: an epoch) and doubles the memory (about M + read_ahead row groups per worker).
+#: Waymo-like shards (16 segments, row groups of 16 consecutive frames) batches of 8 hold about
+#: ``min(M, 8)`` distinct segments — 8 is the smallest ``M`` that fills a batch of 8 — and the memory
+#: of a worker grows with ``M`` (about ``M + read_ahead`` row groups).
 DEFAULT_SHUFFLE_ROW_GROUPS = 8
 #: Block-shuffle size (positions) applied on top of the lanes (``shuffle_buffer``, ``B``); 0 is off.
 #: The lanes already deal one row of every open row group per ``M`` positions in a random order;
@@ -141,6 +142,10 @@ DEFAULT_SHUFFLE_ROW_GROUPS = 8
 DEFAULT_SHUFFLE_BUFFER = 0
 #: Row groups each worker reads ahead of the one it needs now (background thread).
 DEFAULT_READ_AHEAD = 2
+#: With ``cache_dir``: shards each worker downloads at once ahead of need (a bounded pool). On an
+#: object store a download is latency-bound for small shards; several in flight hide it (measured,
+#: ``monojsg bench loader --local-s3 --latency-ms 20``, ``docs/loader.md``).
+DEFAULT_DOWNLOAD_AHEAD = 4
 #: Default bound of the local cache of remote shards (bytes), when ``cache_dir`` is set.
 DEFAULT_CACHE_BYTES = 64 << 30
 
@@ -150,10 +155,15 @@ class StreamConfig:
     """How shards are streamed (``data.loader`` keys of the training config, next to :class:`LoaderConfig`'s).
 
     Attributes:
-        shuffle_row_groups: ``M``, row groups open side by side in the global sequence (memory:
+        shuffle_row_groups: ``M``, partitions (open row groups) per reading process on the topology
+            a run starts on: the canonical partition count is ``M × ranks × workers`` there (memory:
             about ``M + read_ahead`` row groups per worker, ``docs/loader.md``).
+        canonical_partitions: ``C``, fixed explicitly (0: ``M × ranks × workers`` of the first run).
+            A run resumes on topologies whose ``ranks × workers`` divides ``C``; a process holds
+            about ``C / (ranks × workers)`` row groups.
         shuffle_buffer: ``B``, block-shuffle size in positions (0: off).
         read_ahead: row groups read ahead per worker.
+        download_ahead: with ``cache_dir``, shards downloaded ahead of need at once, per worker.
         cache_dir: local cache of remote shards (``None``: stream them with range reads).
         cache_bytes: bound of that cache (LRU), shared by every worker and rank of the machine.
         storage_options: passed to :func:`monojsg.storage.resolve` (endpoint, credentials).
@@ -162,8 +172,10 @@ class StreamConfig:
     """
 
     shuffle_row_groups: int = DEFAULT_SHUFFLE_ROW_GROUPS
+    canonical_partitions: int = 0
     shuffle_buffer: int = DEFAULT_SHUFFLE_BUFFER
     read_ahead: int = DEFAULT_READ_AHEAD
+    download_ahead: int = DEFAULT_DOWNLOAD_AHEAD
     cache_dir: str | None = None
     cache_bytes: int = DEFAULT_CACHE_BYTES
     storage_options: dict[str, Any] = field(default_factory=dict)
@@ -173,8 +185,10 @@ class StreamConfig:
     def __post_init__(self) -> None:
         if self.shuffle_row_groups < 1:
             raise ValueError(f"shuffle_row_groups must be >= 1, got {self.shuffle_row_groups}")
-        if self.shuffle_buffer < 0 or self.read_ahead < 0:
-            raise ValueError("shuffle_buffer and read_ahead must be >= 0")
+        if self.shuffle_buffer < 0 or self.read_ahead < 0 or self.canonical_partitions < 0:
+            raise ValueError("shuffle_buffer, read_ahead and canonical_partitions must be >= 0")
+        if self.download_ahead < 1:
+            raise ValueError(f"download_ahead must be >= 1, got {self.download_ahead}")
         if self.cache_bytes <= 0:
             raise ValueError(f"cache_bytes must be positive, got {self.cache_bytes}")
 
@@ -188,7 +202,7 @@ class StreamConfig:
         if unknown:
             raise ValueError(f"unknown stream config keys: {sorted(unknown)}")
         kw = dict(d)
-        for k in ("shuffle_row_groups", "shuffle_buffer", "read_ahead", "cache_bytes"):
+        for k in ("shuffle_row_groups", "canonical_partitions", "shuffle_buffer", "read_ahead", "download_ahead", "cache_bytes"):
             if k in kw:
                 kw[k] = int(kw[k])
         return cls(**kw)

@@ -1,9 +1,10 @@
 """The training loader: :class:`ShardLoader` (``DataLoader`` with a topology-free resume) and :func:`build_loader`.
 
-Resume: the state is the epoch and the *global position* ``k`` of the sequence the run has
-consumed (every rank has consumed the same number of steps of ``W·b`` positions, so one number
-covers them all). A state taken with any ``(world_size, num_workers, batch_size)`` resumes with any
-other: the positions after ``k`` are split by the same rule (:mod:`monojsg.datasets.plan`).
+Resume: the state is the epoch and, for each canonical partition, how many samples of its stream
+the run has consumed (derived from the number of batches every rank has consumed: in DDP the same
+on every rank, so rank 0's state covers all). A state taken with any ``(world_size, num_workers,
+batch_size)`` resumes with any other whose ``world_size × workers`` divides the canonical partition
+count: each process continues its partitions after their offsets (:mod:`monojsg.datasets.plan`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import os
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -22,19 +24,21 @@ from .dataset import ShardStream
 from .targets import finish_batch
 from .transport import LoaderErrorItem, PackedBatch, packed_collate
 
-#: Version of :meth:`ShardLoader.state_dict` (2: a global position, topology-free).
-STATE_FORMAT = 2
+#: Version of :meth:`ShardLoader.state_dict` (3: per-partition offsets of canonical partitions; 2, a
+#: global position of a sequence every process read from, is refused).
+STATE_FORMAT = 3
 
 
 class ShardLoader(DataLoader):
     """A ``DataLoader`` over a :class:`ShardStream` that resumes mid-epoch exactly, on any topology.
 
-    ``state_dict()`` holds the epoch and the global position consumed (plus what defines the
-    sequence, checked on load; the topology it was taken with is informational).
-    ``load_state_dict(state)`` makes the next ``iter()`` continue the epoch from there, with this
-    loader's world size, workers and batch size. ``set_epoch(e)`` before each epoch, as with
-    ``DistributedSampler``. Workers are persistent by default (``persistent_workers``): the epoch
-    and start position reach them through shared memory.
+    ``state_dict()`` holds the epoch, the per-partition offsets consumed and their sum ``position``
+    (plus what defines the sequence, checked on load: seed, partitions, the manifest's digest; the
+    topology it was taken with is informational). ``load_state_dict(state)`` makes the next
+    ``iter()`` continue the epoch from there, with this loader's world size, workers and batch size
+    (``world_size × workers`` must divide the canonical partition count). ``set_epoch(e)`` before
+    each epoch, as with ``DistributedSampler``. Workers are persistent by default
+    (``persistent_workers``): the epoch and the resume offsets reach them through shared memory.
 
     ``device``: move every batch there (non-blocking from pinned memory) before normalising, so a
     GPU does the arithmetic. ``normalize=False`` leaves the batch in transport form (``uint8``
@@ -54,14 +58,14 @@ class ShardLoader(DataLoader):
         **kwargs: Any,
     ) -> None:
         kwargs.setdefault("collate_fn", packed_collate)
-        dataset.configure(batch_size, drop_last)
+        dataset.configure(batch_size, drop_last, num_workers)
         super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, drop_last=drop_last,
                          persistent_workers=bool(persistent_workers and num_workers > 0), **kwargs)  # fmt: skip
         self.device = None if device is None else torch.device(device)
         self.normalize = bool(normalize)
-        self._start = 0
+        self._start: np.ndarray | None = None
         self._consumed = 0
-        self._pending: int | None = None
+        self._pending: np.ndarray | None = None
 
     def set_epoch(self, epoch: int) -> None:
         if int(epoch) != self.dataset.epoch:
@@ -70,20 +74,28 @@ class ShardLoader(DataLoader):
 
     def __len__(self) -> int:
         """Batches of this rank in a whole epoch."""
-        return len(self.dataset.batches(0))
+        return len(self.dataset.schedule(np.zeros(self.dataset.partitions, np.int64)))
 
-    def position(self) -> int:
-        """Global position of the sequence consumed so far this epoch (by every rank together)."""
+    def offsets(self) -> np.ndarray:
+        """``[C]`` samples of each canonical partition consumed so far this epoch (by every rank together)."""
         if self._pending is not None:
             return self._pending
-        return self.dataset.position_after(self._start, self._consumed)
+        if self._start is None:
+            return np.zeros(self.dataset.partitions, np.int64)
+        return self.dataset.consumed(self._start, self._consumed)
+
+    def position(self) -> int:
+        """Samples of the epoch consumed so far (by every rank together)."""
+        return int(self.offsets().sum())
 
     def state_dict(self) -> dict[str, Any]:
         ds = self.dataset
+        off = self.offsets()
         return {
             "format": STATE_FORMAT,
             "epoch": ds.epoch,
-            "position": self.position(),
+            "position": int(off.sum()),
+            "offsets": off.tolist(),
             **ds.sequence_key(),
             # the topology it was taken with (not required to match)
             "batch_size": self.batch_size,
@@ -94,17 +106,20 @@ class ShardLoader(DataLoader):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.dataset.check_sequence_key(state)
-        self.dataset.set_epoch(int(state["epoch"]))
-        pos = int(state["position"])
-        if not 0 <= pos <= self.dataset.num_frames:
-            raise ValueError(f"cannot resume: position {pos} is outside the epoch's {self.dataset.num_frames} frames")
-        self._pending = pos
+        ds = self.dataset
+        ds.check_sequence_key(state)
+        ds.set_epoch(int(state["epoch"]))
+        off = np.asarray(state["offsets"], np.int64)
+        ds.set_resume(off)  # checks the offsets against the epoch's partitions
+        ds.topology().check(ds.partitions)
+        self._pending = off
 
     def __iter__(self) -> Iterator[Any]:
-        start = self._pending or 0
+        ds = self.dataset
+        ds.topology().check(ds.partitions)  # before any worker starts
+        start = self._pending if self._pending is not None else np.zeros(ds.partitions, np.int64)
         self._pending = None
-        self.dataset.set_start(start)  # workers read it when they start this iteration
+        ds.set_resume(start)  # workers read it when they start this iteration
         it = super().__iter__()
         return self._batches(it, start)
 
@@ -122,14 +137,14 @@ class ShardLoader(DataLoader):
             batch = finish_batch(batch, self.dataset.cfg)
         return batch
 
-    def _batches(self, it: Iterator[Any], start: int) -> Iterator[Any]:
+    def _batches(self, it: Iterator[Any], start: np.ndarray) -> Iterator[Any]:
         self._start, self._consumed = start, 0
         for batch in it:
             if isinstance(batch, LoaderErrorItem):
                 raise ShardError(batch.message)
             self._consumed += 1
             yield self._finish(batch)
-        self._start, self._consumed = 0, 0
+        self._start, self._consumed = None, 0
 
 
 def build_loader(

@@ -3,19 +3,25 @@ optionally through a local :class:`~monojsg.datasets.cache.ShardCache`, with rea
 
 :class:`ShardSource` reads the manifest and every shard's Parquet footer once (in the process that
 builds the dataset), so a bad dataset fails before any worker starts and no worker fetches a footer
-again: workers open files with the footer they inherited. Per process it keeps a few files open
-(LRU). :class:`RowGroupReader` reads row groups in a background thread, ``read_ahead`` of them ahead
-of the one the worker needs now (pyarrow releases the GIL while it reads and decompresses).
+again: workers open files with the footer they inherited. Per process it keeps a bounded number of
+files open (LRU; an evicted file is closed, :meth:`ShardSource.close` closes the rest), counts what it
+reads (:class:`ReadStats`: row groups, rows decoded, bytes read through the file), and with a cache
+downloads the shards the next row groups need ahead of time, several at once (``prefetch``).
+:class:`RowGroupReader` reads row groups in a background thread, ``read_ahead`` of them ahead of the
+one the worker needs now (pyarrow releases the GIL while it decompresses).
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import threading
 from collections import OrderedDict
 from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
@@ -25,7 +31,7 @@ from monojsg import storage
 from monojsg.schema import MANIFEST_NAME, Manifest, ShardError, check_schema_version
 
 from .cache import ShardCache
-from .config import DEFAULT_READ_AHEAD
+from .config import DEFAULT_DOWNLOAD_AHEAD, DEFAULT_READ_AHEAD
 
 
 def shard_uri(root: str, file: str) -> str:
@@ -67,6 +73,61 @@ class ShardFile:
     local: bool
 
 
+@dataclass
+class ReadStats:
+    """What one process read: row groups, rows decoded (every row of each row group read, as Arrow
+    decodes them), and bytes read from the shard files (counted by :class:`CountingFile`)."""
+
+    row_groups: int = 0
+    rows: int = 0
+    bytes: int = 0
+
+
+class CountingFile(io.RawIOBase):
+    """A read-only file that counts the bytes read through it into ``stats.bytes`` (and closes ``raw``)."""
+
+    def __init__(self, raw: Any, stats: ReadStats) -> None:
+        super().__init__()
+        self.raw, self.stats = raw, stats
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.raw.read(n)
+        self.stats.bytes += len(data)
+        return data
+
+    def readinto(self, b: Any) -> int:
+        data = self.read(len(b))
+        b[: len(data)] = data
+        return len(data)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.raw.close()
+        super().close()
+
+
+def manifest_digest(manifest: Manifest) -> str:
+    """The identity of a shard set: sha256 over every entry's file name, sha256 and row count, in order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for e in manifest.shards:
+        h.update(f"{e.file}\x00{e.sha256}\x00{e.num_rows}\n".encode())
+    return h.hexdigest()[:32]
+
+
 class ShardSource:
     """The shard files of a manifest, their footers, and per-process open handles.
 
@@ -74,7 +135,8 @@ class ShardSource:
         root: shard directory (local path or URI).
         storage_options: passed to :func:`monojsg.storage.resolve`.
         cache_dir, cache_bytes: a local cache for remote shards (``None``: stream them).
-        open_files: files kept open per process.
+        open_files: files kept open per process (LRU; an evicted file is closed).
+        download_ahead: with a cache, shards downloaded ahead of need at once (:meth:`prefetch`).
     """
 
     def __init__(
@@ -84,12 +146,15 @@ class ShardSource:
         cache_dir: str | os.PathLike[str] | None = None,
         cache_bytes: int = 0,
         open_files: int = 8,
+        download_ahead: int = DEFAULT_DOWNLOAD_AHEAD,
     ) -> None:
         self.root = os.fspath(root)
         self.storage_options = dict(storage_options or {})
         self.manifest = Manifest.read(self.root, self.storage_options)
         self.manifest_uri = storage.join(self.root, MANIFEST_NAME)
         self.open_files = max(1, int(open_files))
+        self.download_ahead = max(1, int(download_ahead))
+        self.digest = manifest_digest(self.manifest)
         self.files: list[ShardFile] = []
         self.meta: list[pq.FileMetaData] = []
         remote = any(not storage.is_local(shard_uri(self.root, e.file)) for e in self.manifest.shards)
@@ -104,8 +169,16 @@ class ShardSource:
         self.cache = None
         if cache_dir is not None and any(not f.local for f in self.files):
             self.cache = ShardCache(cache_dir, cache_bytes, self.storage_options)
+        self._reset_process_state()
+
+    def _reset_process_state(self) -> None:
+        """Handles, counters and downloads are per process (a forked or spawned worker starts afresh)."""
         self._open: OrderedDict[int, pq.ParquetFile] = OrderedDict()
         self._pid = os.getpid()
+        self.stats = ReadStats()
+        self._downloads: dict[int, Future] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
 
     def _probe(self, entry: Any) -> tuple[ShardFile, pq.FileMetaData]:
         """One manifest entry's file: size (checked against ``num_bytes``), footer, schema version, rows."""
@@ -128,50 +201,121 @@ class ShardSource:
             raise ShardError(f"{uri}: {meta.num_rows} rows, the manifest says {entry.num_rows}")
         return ShardFile(uri, entry.sha256, size, storage.is_local(uri)), meta
 
+    def own_process(self) -> None:
+        """Drop what belongs to another process (a forked worker inherits its parent's handles)."""
+        if self._pid != os.getpid():
+            self._reset_process_state()
+
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_open": OrderedDict()}
+        skip = ("_open", "_pid", "stats", "_downloads", "_pool", "_lock")
+        return {k: v for k, v in self.__dict__.items() if k not in skip}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._reset_process_state()
 
     def __len__(self) -> int:
         return len(self.files)
 
     def open(self, si: int) -> pq.ParquetFile:
-        """Shard ``si`` as a ``ParquetFile`` (its footer from construction; cached copy when configured)."""
-        if self._pid != os.getpid():  # a forked worker: handles of the parent are not ours
-            self._open = OrderedDict()
-            self._pid = os.getpid()
+        """Shard ``si`` as a ``ParquetFile`` (its footer from construction; cached copy when configured).
+
+        Reads go through a :class:`CountingFile` (``stats.bytes``); at most ``open_files`` files stay
+        open (the least recently used is closed).
+        """
+        self.own_process()
         pf = self._open.get(si)
         if pf is not None:
             self._open.move_to_end(si)
             return pf
         f = self.files[si]
         for attempt in range(3):
+            raw = None
             try:
                 if f.local:
                     path = storage.local_path(f.uri)
                     if not path.exists():
                         raise ShardError(f"{f.uri}: shard file is missing")
-                    pf = pq.ParquetFile(path, metadata=self.meta[si])
+                    raw = open(path, "rb")  # noqa: SIM115 (closed with the ParquetFile, below)
+                    pre_buffer = False
                 else:
-                    local = self.cache.get(f.uri, f.sha256, f.size) if self.cache is not None else None
-                    if local is not None:
-                        pf = pq.ParquetFile(local, metadata=self.meta[si])
-                    else:
-                        pf = pq.ParquetFile(storage.open_input(f.uri, self.storage_options), metadata=self.meta[si], pre_buffer=True)
+                    local = self._cached(si)
+                    raw = open(local, "rb") if local is not None else storage.open_input(f.uri, self.storage_options)  # noqa: SIM115
+                    pre_buffer = local is None
+                pf = pq.ParquetFile(pa.PythonFile(CountingFile(raw, self.stats), mode="r"), metadata=self.meta[si],
+                                    pre_buffer=pre_buffer)  # fmt: skip
                 break
             except FileNotFoundError:  # evicted from the cache between get and open: fetch again
+                if raw is not None:
+                    raw.close()
                 if attempt == 2:
                     raise ShardError(f"{f.uri}: the cached copy keeps disappearing (cache too small?)") from None
             except storage.StorageError as exc:
                 raise ShardError(f"{f.uri}: cannot open ({exc})") from None
         self._open[si] = pf
         while len(self._open) > self.open_files:
-            self._open.popitem(last=False)
+            self._open.popitem(last=False)[1].close()
         return pf
 
+    def _cached(self, si: int) -> Path | None:
+        """The local copy of remote shard ``si`` (waiting for its prefetch, or downloading it now); ``None``
+        without a cache or when the shard does not fit in it."""
+        if self.cache is None:
+            return None
+        with self._lock:
+            fut = self._downloads.pop(si, None)
+        if fut is not None:
+            try:
+                return fut.result()
+            except FileNotFoundError:
+                pass  # fall through: fetch it here
+        f = self.files[si]
+        return self.cache.get(f.uri, f.sha256, f.size)
+
+    def prefetch(self, shards: Iterable[int]) -> None:
+        """Start downloading ``shards`` into the cache (no-op without a cache or for local shards),
+        ``download_ahead`` at a time in background threads; :meth:`open` waits for them."""
+        if self.cache is None:
+            return
+        self.own_process()
+        with self._lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=self.download_ahead, thread_name_prefix="monojsg-fetch")
+            for si in shards:
+                f = self.files[si]
+                if f.local or si in self._downloads or si in self._open:
+                    continue
+                self._downloads[si] = self._pool.submit(self.cache.get, f.uri, f.sha256, f.size)
+
+    def close(self) -> None:
+        """Close every open file and stop the downloads not started yet (the source can be used again)."""
+        if self._pid != os.getpid():
+            self._reset_process_state()
+            return
+        while self._open:
+            self._open.popitem(last=False)[1].close()
+        with self._lock:
+            pool, self._pool = self._pool, None
+            for fut in self._downloads.values():
+                fut.cancel()
+            self._downloads.clear()
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def __enter__(self) -> ShardSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def read_row_group(self, si: int, g: int, columns: Iterable[str]) -> pa.Table:
+        """Row group ``g`` of shard ``si``, projected to ``columns`` (those present); counted in ``stats``."""
         pf = self.open(si)
         cols = [c for c in columns if c in pf.schema_arrow.names]
-        return pf.read_row_group(g, columns=cols)
+        table = pf.read_row_group(g, columns=cols)
+        self.stats.row_groups += 1
+        self.stats.rows += table.num_rows
+        return table
 
     def summary(self) -> dict[str, Any]:
         return {"root": self.root, "shards": len(self.files), "bytes": sum(f.size for f in self.files),
@@ -187,7 +331,8 @@ class RowGroupReader:
     ``schedule(keys)`` gives the order in which ``(shard, row_group)`` keys will be needed;
     ``get(key)`` returns the table (waiting for it if it is still being read) and keeps up to
     ``depth`` later ones in flight. One thread does every read, so the source's handles are used
-    by one thread only.
+    by one thread only. With a cache, the shards of the next keys are downloaded ahead
+    (:meth:`ShardSource.prefetch`, ``source.download_ahead`` distinct shards past the current key).
     """
 
     def __init__(self, source: ShardSource, columns: Iterable[str], depth: int = DEFAULT_READ_AHEAD) -> None:
@@ -202,6 +347,18 @@ class RowGroupReader:
     def schedule(self, keys: list[tuple[int, int]]) -> None:
         self._order = list(keys)
         self._next = 0
+        self._prefetch()
+
+    def _prefetch(self) -> None:
+        if self.source.cache is None:
+            return
+        want: list[int] = []
+        for si, _ in self._order[self._next :]:
+            if si not in want:
+                want.append(si)
+                if len(want) > self.source.download_ahead:
+                    break
+        self.source.prefetch(want)
 
     def _submit(self, key: tuple[int, int]) -> Future:
         fut = self._futures.get(key)
@@ -214,6 +371,7 @@ class RowGroupReader:
         fut = self._submit(key)
         if self._next < len(self._order) and self._order[self._next] == key:
             self._next += 1
+        self._prefetch()
         for k in self._order[self._next : self._next + self.depth]:
             self._submit(k)
         try:

@@ -1,12 +1,16 @@
 """A local S3-compatible HTTP server for tests and benchmarks: moto in server mode on 127.0.0.1.
 
-Runs ``python -m moto.server`` in a subprocess (its own interpreter, so a busy test process does
+Runs moto's server application in a subprocess (its own interpreter, so a busy test process does
 not slow it down) on a free loopback port and tears it down on exit::
 
     with LocalS3Server() as s3:
         s3.create_bucket("shards")
         env = s3.env()            # AWS_ENDPOINT_URL, dummy credentials, region
         ...                       # monojsg commands read and write s3://shards/...
+
+``LocalS3Server(latency_ms=20)`` answers every request ``latency_ms`` later (a WSGI middleware
+around moto's application; requests are served by concurrent threads, so the delays overlap as
+an object store's round trips do): a cold bucket far away, on loopback.
 
 moto is a test-only dependency (the ``dev`` extra); nothing else in monojsg imports this module.
 """
@@ -35,6 +39,28 @@ TEST_CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "te
 TEST_CLIENT_SETTINGS = {"AWS_REQUEST_CHECKSUM_CALCULATION": "WHEN_REQUIRED", "AWS_RESPONSE_CHECKSUM_VALIDATION": "WHEN_REQUIRED"}
 
 
+def serve_s3(host: str, port: int, latency_ms: float = 0.0) -> None:
+    """Serve moto's S3-compatible application on ``host:port`` (threaded), every response
+    ``latency_ms`` late. What :class:`LocalS3Server` runs in its subprocess (``python -m moto.server``
+    plus the delay)."""
+    import signal
+
+    from moto.moto_server.werkzeug_app import DomainDispatcherApplication, MotoRequestHandler, create_backend_app
+    from werkzeug.serving import run_simple
+
+    os.environ.setdefault("MOTO_PORT", str(port))
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    app = DomainDispatcherApplication(create_backend_app)
+    delay = max(0.0, float(latency_ms)) / 1000.0
+
+    def delayed(environ: dict[str, Any], start_response: Any) -> Any:
+        if delay:
+            time.sleep(delay)
+        return app(environ, start_response)
+
+    run_simple(host, int(port), delayed, threaded=True, request_handler=MotoRequestHandler)
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -42,9 +68,9 @@ def _free_port() -> int:
 
 
 class LocalS3Server:
-    """moto's S3 server on ``127.0.0.1:<port>`` in a subprocess."""
+    """moto's S3 server on ``127.0.0.1:<port>`` in a subprocess; ``latency_ms`` added to every request."""
 
-    def __init__(self, port: int | None = None, startup_timeout_s: float = 30.0) -> None:
+    def __init__(self, port: int | None = None, startup_timeout_s: float = 30.0, latency_ms: float = 0.0) -> None:
         try:
             import moto  # noqa: F401
         except ImportError:
@@ -52,12 +78,14 @@ class LocalS3Server:
         self.port = port or _free_port()
         self.endpoint = f"http://127.0.0.1:{self.port}"
         self.startup_timeout_s = startup_timeout_s
+        self.latency_ms = float(latency_ms)
         self._proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> LocalS3Server:
         env = {**os.environ, **TEST_CREDENTIALS}
+        code = f"from monojsg.testing import serve_s3; serve_s3('127.0.0.1', {self.port}, {self.latency_ms!r})"
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
+            [sys.executable, "-c", code],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             env=env,

@@ -44,7 +44,7 @@ def _footer_len(path) -> int:
 def test_loader_streams_shards_from_s3(local_shards, s3_env):
     _, bucket = s3_env
     uri = upload_shards(local_shards, f"{bucket}/kitti-train")
-    local = build_loader(local_shards, CFG, batch_size=3, num_workers=0, seed=2, drop_last=False)
+    local = build_loader(local_shards, CFG, batch_size=3, num_workers=2, seed=2, drop_last=False)  # the same topology
     remote = build_loader(uri, CFG, batch_size=3, num_workers=2, seed=2, drop_last=False)  # range reads, no cache
     assert remote.dataset.source.files[0].uri == f"{uri}/shard-00000.parquet"
     expected = _order(local, 1)

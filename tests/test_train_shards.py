@@ -49,7 +49,7 @@ def test_cli_train_on_shards_with_validation_and_resume(tiny_shards, tmp_path, c
     assert (work / "config.yaml").is_file() and list((work / "tb").iterdir())
     ck = torch.load(work / "last.pt", weights_only=True)
     assert ck["loader"]["position"] == 2 and ck["epoch"] == 1  # 4 frames / batch 2: epoch 1, batch 1
-    assert ck["loader"]["shuffle_row_groups"] == 2 and ck["loader"]["shuffle_buffer"] == 4  # from data.loader
+    assert ck["loader"]["canonical_partitions"] == 2 and ck["loader"]["shuffle_buffer"] == 4  # from data.loader (M = 2 x 1 process)
     # continue the same run to 4 iterations
     assert main(_args(tiny_shards, work, "train.max_iters=4", "train.ckpt_every=2") + ["--resume"]) == 0
     log = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]

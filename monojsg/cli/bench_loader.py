@@ -17,8 +17,12 @@ DESCRIPTION = (
     "batches and of the global sequence for several --shuffle-row-groups / --shuffle-buffer, and peak RSS per "
     "worker. --synthetic-segments writes Waymo-like shards (one per segment, row groups of 16 consecutive frames) "
     "instead of reading SHARDS; --local-s3 also puts the shards on a local S3-compatible server (moto, a dev "
-    "dependency) and measures, in the same run, the remote loader with a warm cache against the local one and "
-    "the bytes the first epoch reads over HTTP. Timings on a shared machine are pessimistic."
+    "dependency) and measures, in the same run, the first epoch from a cold bucket (--latency-ms added to every "
+    "request) beside the local first epoch, the bytes it reads over HTTP, and the remote loader with a warm cache "
+    "against the local one. Always printed first: the read amplification (bytes read and rows decoded per delivered "
+    "sample, per process and in total) of 1 rank x --workers read for real from the readers' counters, and with "
+    "--simulate-ranks W of W ranks x --workers from the plan (read for real too when W x workers <= "
+    "--run-max-processes). Timings on a shared machine are pessimistic."
 )
 
 
@@ -40,6 +44,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bench on N Waymo-like synthetic segments written to a temporary folder")
     parser.add_argument("--segment-frames", type=int, default=48, help="frames per synthetic segment")
     parser.add_argument("--local-s3", action="store_true", help="also stream the shards from a local S3-compatible server")
+    parser.add_argument("--latency-ms", type=float, default=0.0,
+                        help="with --local-s3: milliseconds the server adds to every request (a far-away bucket)")
+    parser.add_argument("--canonical-partitions", type=int, default=None, metavar="C",
+                        help="canonical partition count (default: shuffle-row-groups x ranks x workers)")
+    parser.add_argument("--download-ahead", type=int, default=None,
+                        help="with a cache: shards each worker downloads at once ahead of need (default: the loader's)")
+    parser.add_argument("--simulate-ranks", type=int, default=0, metavar="W",
+                        help="also the read amplification of W ranks x --workers (planned; read for real when small)")
+    parser.add_argument("--run-max-processes", type=int, default=4,
+                        help="read a simulated topology for real when ranks x workers is at most this")
+    parser.add_argument("--amplification-only", action="store_true",
+                        help="print the read amplification and stop (no timed phases)")
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
 
 
@@ -51,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
     if args.shards is None and not args.synthetic_segments:
         print("error: give SHARDS or --synthetic-segments")
         return 2
-    over = {k: v for k, v in (("shuffle_row_groups", args.shuffle_row_groups), ("shuffle_buffer", args.shuffle_buffer)) if v is not None}
+    over = {k: v for k, v in (("shuffle_row_groups", args.shuffle_row_groups), ("shuffle_buffer", args.shuffle_buffer),
+                              ("canonical_partitions", args.canonical_partitions),
+                              ("download_ahead", args.download_ahead)) if v is not None}  # fmt: skip
     cfg = None if args.preset == "auto" else (LoaderConfig.kitti() if args.preset == "kitti" else LoaderConfig.waymo())
     try:
         res = bench_loader(
@@ -69,6 +87,10 @@ def run(args: argparse.Namespace) -> int:
             synthetic_segments=args.synthetic_segments,
             segment_frames=args.segment_frames,
             local_s3=args.local_s3,
+            latency_ms=args.latency_ms,
+            simulate_ranks=args.simulate_ranks,
+            run_max_processes=args.run_max_processes,
+            amplification_only=args.amplification_only,
         )
     except (ShardError, ValueError) as exc:
         print(f"error: {exc}")
