@@ -686,8 +686,9 @@ class _RemoteShards:
         return self
 
     def cold_epochs(self, cfg, workers, batch_size, stream, rstream, local: Path) -> dict[str, Any]:
-        """First epochs, each from construction on (fresh loader and workers): the local shards, then the
-        bucket with a cold cache, then without a cache — samples/s, and bytes over the wire."""
+        """First epochs with a fresh loader and workers: the local shards, then the bucket with a cold
+        cache, then without a cache — samples/s over the epoch (from ``iter()`` to the last batch) and
+        with the construction (manifest and footers) included, and bytes over the wire."""
         out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes, "listed_bytes": self.listed_bytes,
                                "latency_ms": self.latency_ms}
         for key, root, sc in (("local", local, stream), ("cold_cache", self.uri, rstream), ("no_cache", self.uri, stream)):
@@ -695,19 +696,26 @@ class _RemoteShards:
             t = time.perf_counter()
             batches, _ = _stream_batches(root, cfg, workers, batch_size, normalize=False,
                                          stream=StreamConfig(**{**sc.to_dict(), "persistent_workers": False}))
+            built = time.perf_counter()
             samples = sum(len(b["frame_id"]) for b in batches())
-            dt = time.perf_counter() - t
+            end = time.perf_counter()
             out[key] = {"bytes": self.proxy.bytes_down, "vs_total": round(self.proxy.bytes_down / self.total_bytes, 3),
                         "vs_listed": round(self.proxy.bytes_down / self.listed_bytes, 3), "samples": samples,
-                        "seconds": round(dt, 2), "samples_per_s": round(samples / dt, 1), "requests": self.proxy.connections}
-            self.log(f"  first epoch, {key.replace('_', ' ')}: {samples} samples in {dt:.1f} s = {samples / dt:.1f} samples/s"
+                        "construct_s": round(built - t, 2), "epoch_s": round(end - built, 2),
+                        "samples_per_s": round(samples / (end - built), 1),
+                        "samples_per_s_with_construction": round(samples / (end - t), 1), "requests": self.proxy.connections}
+            self.log(f"  first epoch, {key.replace('_', ' ')}: construction {built - t:.2f} s, {samples} samples in "
+                     f"{end - built:.1f} s = {samples / (end - built):.1f} samples/s ({samples / (end - t):.1f} with the construction)"
                      + ("" if key == "local" else
                         f", {self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shard files"
                         + (f" ({out[key]['vs_listed']} x the {self.listed_bytes / 1e6:.1f} MB the manifest lists)"
                            if self.listed_bytes != self.total_bytes else "")))
-        out["cold_vs_local"] = round(out["cold_cache"]["samples_per_s"] / out["local"]["samples_per_s"], 3)
+        lo, co = out["local"], out["cold_cache"]
+        out["cold_vs_local"] = round(co["samples_per_s"] / lo["samples_per_s"], 3)
+        out["cold_vs_local_with_construction"] = round(co["samples_per_s_with_construction"] / lo["samples_per_s_with_construction"], 3)
         self.log(f"  cold bucket ({self.latency_ms:g} ms per request, cache_dir, {rstream.download_ahead} downloads in flight "
-                 f"per worker): first epoch at {out['cold_vs_local']} x the local shards' throughput")
+                 f"per worker): first epoch at {out['cold_vs_local']} x the local shards' throughput "
+                 f"({out['cold_vs_local_with_construction']} x with the construction)")
         out["bytes_after_cold"] = self.proxy.bytes_down
         return out
 

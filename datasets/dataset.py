@@ -244,6 +244,11 @@ class ShardStream(IterableDataset):
                 g += 1
         return out
 
+    def close(self) -> None:
+        """Close the shard files this process has open (an in-process iteration's; workers close theirs
+        when they exit). The stream stays usable."""
+        self.source.close()
+
     # -- counters -------------------------------------------------------------------------------
     def read_counters(self, workers: int | None = None) -> list[dict[str, int]]:
         """What each reading process of this rank read since the last :meth:`reset_counters`:
@@ -317,9 +322,9 @@ class ShardStream(IterableDataset):
         if info is None:  # a bare in-process iteration resumes once, then starts epochs afresh
             self._start, self._yielded = offsets, 0
             self._control[_RESUME] = 0
-        return self._generate(frames, epoch, w, in_worker=info is not None)
+        return self._generate(frames, epoch, w, in_worker=info is not None, held=-(-plan.partitions // topo.processes))
 
-    def _generate(self, frames: np.ndarray, epoch: int, worker: int, in_worker: bool) -> Iterator[Any]:
+    def _generate(self, frames: np.ndarray, epoch: int, worker: int, in_worker: bool, held: int = 1) -> Iterator[Any]:
         transform = self._transform or _DefaultTransform(self.cfg, self.normalize)
         rg_of = np.searchsorted(self._rg_first, frames, side="right") - 1
         uniq, first_use, counts = np.unique(rg_of, return_index=True, return_counts=True)
@@ -328,7 +333,8 @@ class ShardStream(IterableDataset):
         rows_of: dict[int, list[int]] = {}
         for g, f in zip(rg_of.tolist(), frames.tolist()):
             rows_of.setdefault(g, []).append(f - int(self._rg_first[g]))
-        reader = RowGroupReader(self.source, self.columns, self.stream.read_ahead)
+        # with a cache, download ahead the shards of the row groups held at once plus the read-ahead
+        reader = RowGroupReader(self.source, self.columns, self.stream.read_ahead, window=held + self.stream.read_ahead)
         reader.schedule([(int(self._rg_shard[g]), int(self._rg_index[g])) for g in order])
         loaded: dict[int, dict[int, FrameRecord]] = {}
         counters = self._counters[worker] if worker < MAX_COUNTED_WORKERS else None
@@ -410,7 +416,8 @@ class ShardFrames(torch.utils.data.Dataset):
 
     ``frames[i]`` → the sample dict of the batch contract (no augmentation unless ``augment``:
     then flip / jitter use ``rng(seed, 0, i)``). ``frames.record(i)`` the raw :class:`FrameRecord`,
-    ``frames.index_of(frame_id)``, ``frames.frame_ids``.
+    ``frames.index_of(frame_id)``, ``frames.frame_ids``. Shard files are opened on demand, a bounded
+    number at once (:class:`monojsg.schema.ShardReader`); ``close()`` or a ``with`` block closes them.
     """
 
     def __init__(self, shard_dir: str | os.PathLike[str], cfg: LoaderConfig | None = None, *, augment: bool = False,
@@ -431,6 +438,15 @@ class ShardFrames(torch.utils.data.Dataset):
     @property
     def frame_ids(self) -> list[str]:
         return self.reader.frame_ids
+
+    def close(self) -> None:
+        self.reader.close()
+
+    def __enter__(self) -> ShardFrames:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def __len__(self) -> int:
         return len(self.reader)

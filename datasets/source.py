@@ -331,14 +331,18 @@ class RowGroupReader:
     ``schedule(keys)`` gives the order in which ``(shard, row_group)`` keys will be needed;
     ``get(key)`` returns the table (waiting for it if it is still being read) and keeps up to
     ``depth`` later ones in flight. One thread does every read, so the source's handles are used
-    by one thread only. With a cache, the shards of the next keys are downloaded ahead
-    (:meth:`ShardSource.prefetch`, ``source.download_ahead`` distinct shards past the current key).
+    by one thread only. With a cache, the shards of the next ``window`` keys are downloaded ahead
+    (:meth:`ShardSource.prefetch`: queued in order of need, ``source.download_ahead`` at once) — a
+    worker that interleaves ``k`` row groups needs all their shards for its first batch, so the window
+    should cover them (``ShardStream`` gives ``k + depth``).
     """
 
-    def __init__(self, source: ShardSource, columns: Iterable[str], depth: int = DEFAULT_READ_AHEAD) -> None:
+    def __init__(self, source: ShardSource, columns: Iterable[str], depth: int = DEFAULT_READ_AHEAD,
+                 window: int | None = None) -> None:
         self.source = source
         self.columns = list(columns)
         self.depth = max(0, int(depth))
+        self.window = max(1, self.depth + 1 if window is None else int(window))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="monojsg-read")
         self._futures: dict[tuple[int, int], Future] = {}
         self._order: list[tuple[int, int]] = []
@@ -352,12 +356,7 @@ class RowGroupReader:
     def _prefetch(self) -> None:
         if self.source.cache is None:
             return
-        want: list[int] = []
-        for si, _ in self._order[self._next :]:
-            if si not in want:
-                want.append(si)
-                if len(want) > self.source.download_ahead:
-                    break
+        want = dict.fromkeys(si for si, _ in self._order[self._next : self._next + self.window])
         self.source.prefetch(want)
 
     def _submit(self, key: tuple[int, int]) -> Future:

@@ -42,7 +42,8 @@ TEST_CLIENT_SETTINGS = {"AWS_REQUEST_CHECKSUM_CALCULATION": "WHEN_REQUIRED", "AW
 def serve_s3(host: str, port: int, latency_ms: float = 0.0) -> None:
     """Serve moto's S3-compatible application on ``host:port`` (threaded), every response
     ``latency_ms`` late. What :class:`LocalS3Server` runs in its subprocess (``python -m moto.server``
-    plus the delay)."""
+    plus the delay). Werkzeug's server closes the connection after each response, so every request
+    also pays a new connection (and a server thread): a pessimistic object store."""
     import signal
 
     from moto.moto_server.werkzeug_app import DomainDispatcherApplication, MotoRequestHandler, create_backend_app

@@ -25,14 +25,14 @@ def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = Non
 
     cols = ["frame_id", "obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
             "obj_location", "obj_rotation_y"]  # fmt: skip
-    reader = ShardReader(root, columns=cols)
     wanted = None if frame_ids is None else set(frame_ids)
     out: dict[str, KittiObjects] = {}
-    for i in range(len(reader)):
-        r = reader[i]
-        if wanted is not None and r.frame_id not in wanted:
-            continue
-        out[r.frame_id] = r.objects()
+    with ShardReader(root, columns=cols) as reader:
+        for i in range(len(reader)):
+            r = reader[i]
+            if wanted is not None and r.frame_id not in wanted:
+                continue
+            out[r.frame_id] = r.objects()
     return out
 
 

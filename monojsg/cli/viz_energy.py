@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             {"frame_id": rec.frame_id, "object": c["object"], "class": c["class"], "argmin_delta_m": c["argmin_delta"]}
             for c in curves
         ]
+    reader.close()
     if summary:
         worst = max(abs(s["argmin_delta_m"]) for s in summary)
         print(f"{len(summary)} objects; largest |argmin dz| = {worst:.3f} m (step {deltas[1] - deltas[0]:.3f} m)")

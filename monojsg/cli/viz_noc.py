@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         if args.export_3d:
             written += export_frame_ply(rec, out, stem)
             written.append(export_frame_glb(rec, out, stem))
+    reader.close()
     if args.grid:
         try:
             r, c = (int(v) for v in args.grid.lower().split("x"))

@@ -26,6 +26,7 @@ def repeat_shard_set(
     out = Path(dst)
     out.mkdir(parents=True, exist_ok=True)
     records = [reader[i] for i in range(len(reader))]
+    reader.close()
     entries: list[ShardEntry] = []
     k = 0
     while k < frames:

@@ -66,6 +66,7 @@ def render_gallery(
         pics[k] = pic
         cmd = f"monojsg viz noc {root} --frame-id {row['frame_id']} --out-dir viz"
         items.append(GalleryItem(f"{rel_dir}/{name}", row["frame_id"], fi, int(row["object"]), lines, cmd))
+    reader.close()
     items.sort(key=lambda it: int(it.path.rsplit("_", 1)[1].split(".")[0]))
     ordered = [pics[k] for k in range(len(rows))]
     cols = min(sheet_cols, len(ordered))

@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import Manifest, ShardError, open_shard
+from monojsg.schema import Manifest, ShardError, opened_shard
 
 from .aggregate import ChangeTracker, SetAggregates
 from .tables import LIDAR_COLUMN, TABLE_COLUMNS, extra_count_columns, row_group_tables, skipped_frames_table
@@ -29,18 +29,20 @@ class RowGroup:
 
 
 def iter_row_groups(root: str | Path, columns: list[str]) -> Iterator[RowGroup]:
-    """Every row group of the shard set in manifest order, projected to ``columns`` (those present)."""
+    """Every row group of the shard set in manifest order, projected to ``columns`` (those present).
+
+    One shard file is open at a time (closed before the next is opened, or when the iteration stops)."""
     root = os.fspath(root)
     man = Manifest.read(root)
     first = 0
     for entry in man.shards:
         path = storage.join(root, entry.file)
-        pf = open_shard(path, expected_bytes=entry.num_bytes, listed=True)
-        have = [c for c in columns if c in pf.schema_arrow.names]
-        for rg in range(pf.metadata.num_row_groups):
-            t = pf.read_row_group(rg, columns=have)
-            yield RowGroup(entry.file, rg, first, t)
-            first += t.num_rows
+        with opened_shard(path, expected_bytes=entry.num_bytes, listed=True) as pf:
+            have = [c for c in columns if c in pf.schema_arrow.names]
+            for rg in range(pf.metadata.num_row_groups):
+                t = pf.read_row_group(rg, columns=have)
+                yield RowGroup(entry.file, rg, first, t)
+                first += t.num_rows
 
 
 class _TableSink:
@@ -83,7 +85,8 @@ def scan_shard_set(
     extras: list[str] = []
     if man.shards:
         try:
-            extras = extra_count_columns(open_shard(storage.join(root, man.shards[0].file)).schema_arrow.names)
+            with opened_shard(storage.join(root, man.shards[0].file)) as pf:
+                extras = extra_count_columns(pf.schema_arrow.names)
         except ShardError:
             pass  # iter_row_groups names the file and the problem
     cols = list(TABLE_COLUMNS) + ([LIDAR_COLUMN] if with_lidar else []) + extras

@@ -35,7 +35,7 @@ from monojsg.schema.columns import (
     object_fields,
 )
 from monojsg.schema.manifest import Manifest, ShardEntry
-from monojsg.schema.reader import ShardReader, check_schema_version, open_shard
+from monojsg.schema.reader import ShardReader, check_schema_version, open_shard, opened_shard
 from monojsg.schema.writer import ShardWriter, sha256_file, write_shard
 
 __all__ = [
@@ -60,6 +60,7 @@ __all__ = [
     "mask_to_rle",
     "object_fields",
     "open_shard",
+    "opened_shard",
     "records_to_table",
     "rle_area",
     "rle_to_mask",

@@ -1,9 +1,13 @@
-"""Reading shards: the version check and :class:`ShardReader` (random access for evaluation and viz)."""
+"""Reading shards: the version check, :func:`opened_shard` and :class:`ShardReader` (random access for
+evaluation and viz). Every reader closes what it opens: ``opened_shard`` is a context manager, and a
+``ShardReader`` keeps at most ``open_files`` shards open (LRU) and closes them on :meth:`ShardReader.close`."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import pyarrow as pa
@@ -18,7 +22,8 @@ from monojsg.schema.manifest import Manifest
 def check_schema_version(path: str | os.PathLike[str], schema: pa.Schema | None = None, storage_options: dict[str, Any] | None = None) -> None:
     """Raise :class:`ShardError` unless ``path`` (local or a URI) is a shard of version :data:`SCHEMA_VERSION`."""
     if schema is None:
-        schema = open_shard(path, storage_options, check_version=False).schema_arrow
+        with opened_shard(path, storage_options, check_version=False) as pf:
+            schema = pf.schema_arrow
     meta = schema.metadata or {}
     version = meta.get(SCHEMA_VERSION_KEY)
     if version is None:
@@ -42,6 +47,7 @@ def open_shard(
     Checks the schema version, and the file size against ``expected_bytes`` (the manifest's
     ``num_bytes``) when given: a truncated or replaced object is refused before any row is read.
     ``listed``: the shard comes from a manifest, so a missing file is reported as such.
+    The caller owns the file: ``pf.close(force=True)`` closes it (or use :func:`opened_shard`).
     """
     uri = os.fspath(path)
     try:
@@ -51,17 +57,31 @@ def open_shard(
             missing = "shard file listed in the manifest is missing" if listed else "shard file not found"
             raise ShardError(f"{uri}: {missing}") from None
         raise ShardError(f"{uri}: shard cannot be opened ({exc})") from None
-    if expected_bytes is not None:
-        size = f.size()
-        if size != expected_bytes:
-            raise ShardError(f"{uri}: {size} bytes, the manifest says {expected_bytes}; the shard was changed or truncated")
     try:
-        pf = pq.ParquetFile(f)
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
-    if check_version:
-        check_schema_version(uri, pf.schema_arrow)
+        if expected_bytes is not None:
+            size = f.size()
+            if size != expected_bytes:
+                raise ShardError(f"{uri}: {size} bytes, the manifest says {expected_bytes}; the shard was changed or truncated")
+        try:
+            pf = pq.ParquetFile(f)
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ShardError(f"{uri}: not a readable Parquet file ({exc})") from None
+        if check_version:
+            check_schema_version(uri, pf.schema_arrow)
+    except BaseException:
+        f.close()
+        raise
     return pf
+
+
+@contextmanager
+def opened_shard(path: str | os.PathLike[str], storage_options: dict[str, Any] | None = None, **kwargs: Any) -> Iterator[pq.ParquetFile]:
+    """:func:`open_shard` as a context manager: the file is closed when the block ends."""
+    pf = open_shard(path, storage_options, **kwargs)
+    try:
+        yield pf
+    finally:
+        pf.close(force=True)
 
 
 class ShardReader:
@@ -69,40 +89,66 @@ class ShardReader:
 
     ``len(reader)``, ``reader[i]`` → :class:`FrameRecord`, ``reader.by_frame_id(fid)``, and
     ``reader.frame_ids``. Row groups are read on demand (one cached), optionally projecting
-    ``columns``.
+    ``columns``. Every shard is opened once at construction (footer, size and version checked) and
+    closed again; later reads reopen it with the footer kept, at most ``open_files`` at once (LRU).
+    ``close()`` (or a ``with`` block) closes what is open.
     """
 
     def __init__(
-        self, root: str | os.PathLike[str], columns: Iterable[str] | None = None, storage_options: dict[str, Any] | None = None
+        self, root: str | os.PathLike[str], columns: Iterable[str] | None = None, storage_options: dict[str, Any] | None = None,
+        open_files: int = 8,
     ) -> None:
         self.root = os.fspath(root)
         self.storage_options = storage_options
         self.manifest = Manifest.read(self.root, storage_options)
         self.columns = None if columns is None else list(dict.fromkeys(["frame_id", *columns]))
+        self.open_files = max(1, int(open_files))
         self._index: list[tuple[int, int, int]] = []  # (shard, row group, row in group)
-        self._files: list[pq.ParquetFile | None] = [None] * len(self.manifest.shards)
+        self._meta: list[pq.FileMetaData] = []
+        self._open: OrderedDict[int, pq.ParquetFile] = OrderedDict()
         self.frame_ids: list[str] = []
         for si, entry in enumerate(self.manifest.shards):
-            pf = self._file(si)
+            with opened_shard(self._uri(si), self.storage_options, expected_bytes=entry.num_bytes, listed=True) as pf:
+                meta = pf.metadata
+            self._meta.append(meta)
             row = 0
-            for rg in range(pf.metadata.num_row_groups):
-                n = pf.metadata.row_group(rg).num_rows
+            for rg in range(meta.num_row_groups):
+                n = meta.row_group(rg).num_rows
                 self._index.extend((si, rg, j) for j in range(n))
                 row += n
             if row != entry.num_rows:
-                raise ShardError(f"{storage.join(self.root, entry.file)}: {row} rows, manifest says {entry.num_rows}")
+                raise ShardError(f"{self._uri(si)}: {row} rows, manifest says {entry.num_rows}")
             self.frame_ids.extend(entry.frame_ids)
         self._by_id = {fid: i for i, fid in enumerate(self.frame_ids)}
         self._cache: tuple[tuple[int, int], list[FrameRecord]] | None = None
 
+    def _uri(self, si: int) -> str:
+        return storage.join(self.root, self.manifest.shards[si].file)
+
     def _file(self, si: int) -> pq.ParquetFile:
-        pf = self._files[si]
-        if pf is None:
-            entry = self.manifest.shards[si]
-            uri = storage.join(self.root, entry.file)
-            pf = open_shard(uri, self.storage_options, expected_bytes=entry.num_bytes, listed=True)
-            self._files[si] = pf
+        pf = self._open.get(si)
+        if pf is not None:
+            self._open.move_to_end(si)
+            return pf
+        try:
+            f = storage.open_input(self._uri(si), self.storage_options)
+        except storage.StorageError as exc:
+            raise ShardError(f"{self._uri(si)}: shard cannot be opened ({exc})") from None
+        pf = self._open[si] = pq.ParquetFile(f, metadata=self._meta[si])
+        while len(self._open) > self.open_files:
+            self._open.popitem(last=False)[1].close(force=True)
         return pf
+
+    def close(self) -> None:
+        """Close the open shard files (the reader stays usable: later reads reopen them)."""
+        while self._open:
+            self._open.popitem(last=False)[1].close(force=True)
+
+    def __enter__(self) -> ShardReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def __len__(self) -> int:
         return len(self._index)

@@ -54,6 +54,7 @@ def reprojection_check(out_dir: str | Path) -> dict[str, Any]:
         worst_px = max(worst_px, float(np.abs(uv - r.noc_uv).max()))
         worst_z = max(worst_z, float(np.abs(p[:, 2] - r.noc_depth).max()))
         n += k.size
+    reader.close()
     return {"noc_samples": n, "max_reprojection_px": worst_px, "max_depth_error_m": worst_z,
             "ok": worst_px <= REPROJECTION_TOL_PX}
 

@@ -16,13 +16,15 @@ are dropped as they come, and only what the camera needs is kept between passes 
 4. ``camera_image``: the camera's JPEGs of the wanted frames;
 
 then frames are assembled in timestamp order. The small components (calibrations, poses, boxes)
-are read whole with column projection and filtered rows.
+are read whole with column projection and filtered rows. Every component file is closed as soon as
+its pass is done (at most one open at a time, also when a pass stops early).
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -216,14 +218,28 @@ class SegmentReader:
     def _err(self, comp: str, message: str) -> WaymoSegmentError:
         return WaymoSegmentError(self.segment, comp, self.paths.get(comp), message)
 
-    def _file(self, comp: str, streamed: bool = False) -> pq.ParquetFile:
+    @contextmanager
+    def _file(self, comp: str, streamed: bool = False) -> Iterator[pq.ParquetFile]:
+        """The component's file, open for the ``with`` block."""
         try:
             source = storage.open_input(self.paths[comp])
-            if streamed:
-                return pq.ParquetFile(source, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
-            return pq.ParquetFile(source)
-        except (OSError, pa.ArrowInvalid) as exc:
+        except OSError as exc:
             raise self._err(comp, f"not a readable Parquet file ({exc})") from None
+        try:
+            try:
+                if streamed:
+                    pf = pq.ParquetFile(source, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
+                else:
+                    pf = pq.ParquetFile(source)
+            except (OSError, pa.ArrowInvalid) as exc:
+                raise self._err(comp, f"not a readable Parquet file ({exc})") from None
+            yield pf
+        finally:
+            source.close()
+
+    def _schema_names(self, comp: str) -> list[str]:
+        with self._file(comp) as pf:
+            return list(pf.schema_arrow.names)
 
     def _check_columns(self, comp: str, pf: pq.ParquetFile, columns: list[str]) -> None:
         have = set(pf.schema_arrow.names)
@@ -232,24 +248,24 @@ class SegmentReader:
             raise self._err(comp, f"missing column(s) {missing}")
 
     def _read(self, comp: str, columns: list[str]) -> pa.Table:
-        pf = self._file(comp)
-        self._check_columns(comp, pf, columns)
-        try:
-            t = pf.read(columns=columns, use_threads=False)
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise self._err(comp, f"cannot be read ({exc})") from None
+        with self._file(comp) as pf:
+            self._check_columns(comp, pf, columns)
+            try:
+                t = pf.read(columns=columns, use_threads=False)
+            except (OSError, pa.ArrowInvalid) as exc:
+                raise self._err(comp, f"cannot be read ({exc})") from None
         if SEG in t.column_names:  # a file must hold only its own segment's rows
             seg = _plain(t.column(SEG))
             t = t.filter(pc.equal(seg, self.segment))
         return t
 
     def _stream(self, comp: str, columns: list[str]) -> Iterator[pa.RecordBatch]:
-        pf = self._file(comp, streamed=True)
-        self._check_columns(comp, pf, columns)
-        try:
-            yield from pf.iter_batches(batch_size=STREAM_BATCH_ROWS, columns=columns, use_threads=False)
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise self._err(comp, f"cannot be read ({exc})") from None
+        with self._file(comp, streamed=True) as pf:
+            self._check_columns(comp, pf, columns)
+            try:
+                yield from pf.iter_batches(batch_size=STREAM_BATCH_ROWS, columns=columns, use_threads=False)
+            except (OSError, pa.ArrowInvalid) as exc:
+                raise self._err(comp, f"cannot be read ({exc})") from None
 
     def _keys(self, comp: str, with_laser: bool = False, with_camera: bool = False) -> tuple[np.ndarray, ...]:
         cols = [TS] + ([LASER] if with_laser else []) + ([CAM] if with_camera else [])
@@ -328,9 +344,9 @@ class SegmentReader:
             t = t.take(pa.array(rows))
             intrinsic = np.array([float_values(t.column(c(f"intrinsic.{n}")))[0] for n in names])
             rsd = 0
-            pf = self._file(comp)
-            if c("rolling_shutter_direction") in pf.schema_arrow.names:
-                rsd = int(int_values(pf.read(columns=[c("rolling_shutter_direction")]).column(0).take(pa.array(rows)))[0])
+            if c("rolling_shutter_direction") in self._schema_names(comp):
+                rsd_col = self._read(comp, [c("rolling_shutter_direction")]).column(0)
+                rsd = int(int_values(rsd_col.take(pa.array(rows)))[0])
             return CameraCalibration(
                 name=self.camera_name,
                 intrinsic=intrinsic,
@@ -346,8 +362,7 @@ class SegmentReader:
         comp = "lidar_calibration"
         c = lambda p: col(comp, p)  # noqa: E731
         cols = [LASER, c("extrinsic.transform"), c("beam_inclination.min"), c("beam_inclination.max")]
-        pf = self._file(comp)
-        has_values = c("beam_inclination.values") in pf.schema_arrow.names
+        has_values = c("beam_inclination.values") in self._schema_names(comp)
         t = self._read(comp, cols + ([c("beam_inclination.values")] if has_values else []))
         try:
             names = enum_values(t.column(LASER), LASER_NAMES)
@@ -378,8 +393,8 @@ class SegmentReader:
         c = lambda p: col(comp, p)  # noqa: E731
         geo = [c(f"box.center.{a}") for a in "xyz"] + [c(f"box.size.{a}") for a in "xyz"] + [c("box.heading")]
         cols = [TS, OBJ, *geo, c("type"), c("num_lidar_points_in_box")]
-        pf = self._file(comp)
-        optional = [n for n in (c("num_top_lidar_points_in_box"), c("difficulty_level.detection")) if n in pf.schema_arrow.names]
+        names = self._schema_names(comp)
+        optional = [n for n in (c("num_top_lidar_points_in_box"), c("difficulty_level.detection")) if n in names]
         t = self._read(comp, cols + optional)
         try:
             ts = int_values(t.column(TS))

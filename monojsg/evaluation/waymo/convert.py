@@ -217,6 +217,7 @@ def load_shards_and_results(
             center, size, heading = kitti_objects_to_boxes(dets[keep], rec.lidar_to_cam)
             _append(pd_parts, seg, ts, dtypes[keep], center, size, heading, score=dets.score[keep])
             summary.pred_boxes += int(keep.sum())
+    reader.close()
     return _table(gt_parts, "gt"), _table(pd_parts, "pred"), summary
 
 
