@@ -296,7 +296,7 @@ def shuffle_quality(batches: list[list[str]], frame_index: dict[str, int], segme
 
 
 def partition_table(ds: ShardStream, segment_of: np.ndarray, batch_size: int, processes: int,
-                    per_process=(1, 2, 4, 8, 16), blocks=(0, 16), epochs: int = 3) -> list[dict[str, Any]]:
+                    per_process=(1, 2, 4, 8, 16), blocks=(0, 64), epochs: int = 3) -> list[dict[str, Any]]:
     """Mixing and memory of ``processes`` reading processes for ``M`` partitions each (``C = M × processes``)
     and block shuffles ``B``, from the plan alone (the loader emits exactly that; ``tests/test_datasets_elastic.py``).
 
@@ -509,6 +509,24 @@ def _amplification_section(base: Path, cfg: LoaderConfig, ds: ShardStream, segme
             run = amplification_run(base, cfg, world, n, batch_size, stream, C)
             out[f"run_{key}"] = run
             _log_amplification(run, "read for real, rank after rank: the readers' counters", log, batch_size)
+    if simulate_ranks and simulate_ranks > 1:  # the run's partitions resumed on fewer ranks
+        C_run = out[f"plan_{simulate_ranks}x{max(1, workers)}"]["canonical_partitions"]
+        mb = row_group_memory(ds)["row_group_mb"]
+        rows = []
+        log(f"the same C = {C_run} resumed on fewer ranks (plan): partitions per process, row groups held, mixing")
+        world = simulate_ranks
+        while world >= 1:
+            a = amplification_plan(ds, world, workers, batch_size, segment_of, C_run)
+            rows.append({"world_size": world, "partitions_per_process": C_run // (world * max(1, workers)),
+                         "row_groups_held": a["row_groups_held_per_process"],
+                         "held_mb": round(a["row_groups_held_per_process"] * mb, 1),
+                         "distinct_segments_per_batch": a["distinct_segments_per_batch"], "bytes_x": a["bytes_x"]})
+            r = rows[-1]
+            log(f"  {world:3d} rank(s) x {max(1, workers)}: {r['partitions_per_process']:4d} partitions per process, holds "
+                f"{r['row_groups_held']:4d} row groups ({r['held_mb']} MB), {r['distinct_segments_per_batch']:5.2f} distinct "
+                f"segments / batch, {r['bytes_x']} x bytes")
+            world //= 2
+        out["resumed_on_fewer_ranks"] = rows
     return out
 
 
@@ -686,12 +704,14 @@ class _RemoteShards:
         return self
 
     def cold_epochs(self, cfg, workers, batch_size, stream, rstream, local: Path) -> dict[str, Any]:
-        """First epochs with a fresh loader and workers: the local shards, then the bucket with a cold
-        cache, then without a cache — samples/s over the epoch (from ``iter()`` to the last batch) and
-        with the construction (manifest and footers) included, and bytes over the wire."""
+        """First epochs with a fresh loader and workers: the local shards, the bucket with a cold cache,
+        the bucket without a cache, the local shards again — samples/s over the epoch (from ``iter()``
+        to the last batch) and with the construction (manifest and footers) included, and bytes over
+        the wire. The local figure is the mean of its two epochs (the load of a shared machine drifts)."""
         out: dict[str, Any] = {"uri": self.uri, "total_bytes": self.total_bytes, "listed_bytes": self.listed_bytes,
                                "latency_ms": self.latency_ms}
-        for key, root, sc in (("local", local, stream), ("cold_cache", self.uri, rstream), ("no_cache", self.uri, stream)):
+        for key, root, sc in (("local", local, stream), ("cold_cache", self.uri, rstream), ("no_cache", self.uri, stream),
+                              ("local_after", local, stream)):
             self.proxy.reset()
             t = time.perf_counter()
             batches, _ = _stream_batches(root, cfg, workers, batch_size, normalize=False,
@@ -706,15 +726,20 @@ class _RemoteShards:
                         "samples_per_s_with_construction": round(samples / (end - t), 1), "requests": self.proxy.connections}
             self.log(f"  first epoch, {key.replace('_', ' ')}: construction {built - t:.2f} s, {samples} samples in "
                      f"{end - built:.1f} s = {samples / (end - built):.1f} samples/s ({samples / (end - t):.1f} with the construction)"
-                     + ("" if key == "local" else
+                     + ("" if key.startswith("local") else
                         f", {self.proxy.bytes_down / 1e6:.2f} MB over the wire = {out[key]['vs_total']} x the shard files"
                         + (f" ({out[key]['vs_listed']} x the {self.listed_bytes / 1e6:.1f} MB the manifest lists)"
                            if self.listed_bytes != self.total_bytes else "")))
-        lo, co = out["local"], out["cold_cache"]
+        co, a, b = out["cold_cache"], out["local"], out.pop("local_after")
+        lo = out["local"] = {"samples_per_s": round((a["samples_per_s"] + b["samples_per_s"]) / 2, 1),
+                             "samples_per_s_with_construction": round((a["samples_per_s_with_construction"]
+                                                                       + b["samples_per_s_with_construction"]) / 2, 1),
+                             "epochs": [a, b]}  # fmt: skip
         out["cold_vs_local"] = round(co["samples_per_s"] / lo["samples_per_s"], 3)
         out["cold_vs_local_with_construction"] = round(co["samples_per_s_with_construction"] / lo["samples_per_s_with_construction"], 3)
         self.log(f"  cold bucket ({self.latency_ms:g} ms per request, cache_dir, {rstream.download_ahead} downloads in flight "
-                 f"per worker): first epoch at {out['cold_vs_local']} x the local shards' throughput "
+                 f"per worker): first epoch at {out['cold_vs_local']} x the local shards' throughput (mean of the two local "
+                 f"epochs, {lo['samples_per_s']} samples/s) "
                  f"({out['cold_vs_local_with_construction']} x with the construction)")
         out["bytes_after_cold"] = self.proxy.bytes_down
         return out
