@@ -37,7 +37,6 @@ from .plan import (
     consumed,
     distinct_per_batch,
     epoch_plan,
-    epoch_sequence,
     max_open,
     rank_correlation,
     rank_schedule,

@@ -240,19 +240,6 @@ def epoch_plan(
     return EpochPlan(seq, part, index, sizes)
 
 
-def epoch_sequence(
-    rg_shard: np.ndarray,
-    rg_rows: np.ndarray,
-    seed: int,
-    epoch: int,
-    shuffle: bool,
-    partitions: int,
-    block: int = 0,
-) -> np.ndarray:
-    """The epoch's global sequence ``[N]`` of flat frame indices (:func:`epoch_plan`'s ``sequence``)."""
-    return epoch_plan(rg_shard, rg_rows, seed, epoch, shuffle, partitions, block).sequence
-
-
 # --- ownership, batches, resume ---------------------------------------------------------------------
 
 

@@ -32,8 +32,9 @@ class DataConfig:
 
     ``loader`` holds ``monojsg.datasets`` ``LoaderConfig`` fields (``input_size: [H, W]``,
     ``max_objects``, ``flip_prob``, ``noc_stride``, ...) and the stream's ``StreamConfig`` fields
-    (``shuffle_row_groups``, ``shuffle_buffer``, ``read_ahead``, ``cache_dir``, ``cache_bytes``,
-    ``storage_options``, ``persistent_workers``, ``normalize_on_device``; docs/loader.md); they
+    (``shuffle_row_groups``, ``canonical_partitions``, ``shuffle_buffer``, ``read_ahead``, ``download_ahead``,
+    ``cache_dir``, ``cache_bytes``, ``storage_options``, ``persistent_workers``, ``normalize_on_device``;
+    docs/loader.md); they
     are validated by the loader itself. ``train_shards`` / ``val_shards`` may be object-store URIs.
     """
 

@@ -15,9 +15,9 @@ def loader_configs(cfg: ExperimentConfig) -> tuple[Any, Any]:
     """``data.loader`` → ``(LoaderConfig, StreamConfig)`` of ``monojsg.datasets`` (validated there).
 
     ``data.loader`` holds the fields of both: how a frame becomes a sample (``input_size``,
-    ``flip_prob``, …) and how shards are streamed (``shuffle_row_groups``, ``shuffle_buffer``,
-    ``read_ahead``, ``cache_dir``, ``cache_bytes``, ``storage_options``, ``persistent_workers``,
-    ``normalize_on_device``).
+    ``flip_prob``, …) and how shards are streamed (``shuffle_row_groups``, ``canonical_partitions``,
+    ``shuffle_buffer``, ``read_ahead``, ``download_ahead``, ``cache_dir``, ``cache_bytes``,
+    ``storage_options``, ``persistent_workers``, ``normalize_on_device``).
     """
     from monojsg.datasets.config import LoaderConfig, StreamConfig
 

@@ -327,7 +327,8 @@ class Trainer:
         self.iteration = int(ck["iteration"])
         self.epoch = int(ck["epoch"])
         if ck.get("loader") is not None and hasattr(self.train_loader, "load_state_dict"):
-            # the shard loader resumes on any world size / workers / batch size (a global position)
+            # the shard loader resumes on any world size / workers / batch size whose ranks x workers divides
+            # its canonical partition count (per-partition offsets)
             if hasattr(self.train_loader, "set_epoch"):
                 self.train_loader.set_epoch(self.epoch)
             self.train_loader.load_state_dict(ck["loader"])

@@ -14,7 +14,8 @@ DESCRIPTION = (
     "--kitti-root, default the root recorded in the manifest). A last phase repeats the dataset --grow times "
     "to show that memory does not grow with its size. Also printed: the in-memory size of a row group, the "
     "shuffle quality (distinct segments per batch, rank correlation of emission vs storage order) of the emitted "
-    "batches and of the global sequence for several --shuffle-row-groups / --shuffle-buffer, and peak RSS per "
+    "batches and, from the plan, the mixing and memory of a process for several partitions per process / "
+    "--shuffle-buffer, and peak RSS per "
     "worker. --synthetic-segments writes Waymo-like shards (one per segment, row groups of 16 consecutive frames) "
     "instead of reading SHARDS; --local-s3 also puts the shards on a local S3-compatible server (moto, a dev "
     "dependency) and measures, in the same run, the first epoch from a cold bucket (--latency-ms added to every "
@@ -38,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=2, help="phases take turns this many times (fairer on a loaded machine)")
     parser.add_argument("--cpu-samples", type=int, default=64, help="samples per pipeline of the in-process CPU-cost phase")
     parser.add_argument("--preset", choices=("auto", "kitti", "waymo"), default="auto", help="input size preset")
-    parser.add_argument("--shuffle-row-groups", type=int, default=None, help="row groups open side by side (default: the loader's)")
+    parser.add_argument("--shuffle-row-groups", type=int, default=None, help="partitions (open row groups) per reading process (default: the loader's)")
     parser.add_argument("--shuffle-buffer", type=int, default=None, help="block-shuffle size (default: the loader's)")
     parser.add_argument("--synthetic-segments", type=int, default=0, metavar="N",
                         help="bench on N Waymo-like synthetic segments written to a temporary folder")
