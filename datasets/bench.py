@@ -362,7 +362,7 @@ def amplification_plan(ds: ShardStream, world: int, workers: int, batch_size: in
             held.append(max_open(rg_of[fr]))
     out = {"world_size": world, "workers": topo.workers, "canonical_partitions": C, "per_process": per,
            **_amplification(per, frame_bytes), "distinct_segments_per_batch": round(float(np.mean(d)), 2),
-           "row_groups_held_per_process": int(max(held))}
+           "row_groups_held_per_process": int(max(held)), "row_groups": len(rg_rows)}
     old = epoch_plan(ds._rg_shard, rg_rows, ds.seed, epoch, True, ds.stream.shuffle_row_groups, ds.stream.shuffle_buffer).sequence
     steps = len(old) // (world * batch_size)
     pos = np.arange(steps * world * batch_size)
@@ -403,6 +403,11 @@ def amplification_run(shard_dir: str | Path, cfg: LoaderConfig, world: int, work
 def _log_amplification(a: dict[str, Any], how: str, log: Callable[[str], None], batch_size: int) -> None:
     log(f"read amplification, {a['world_size']} rank(s) x {a['workers']} worker(s), C = {a['canonical_partitions']} "
         f"partitions ({how}):")
+    G = a.get("row_groups", a["canonical_partitions"])
+    if G < a["canonical_partitions"]:
+        log(f"  note: {G} row groups for {a['canonical_partitions']} partitions: row groups are cut into runs of rows, "
+            f"each read by up to {-(-a['canonical_partitions'] // G)} processes (a larger dataset, or the shards listed "
+            "more times with --repeat, has a row group per partition)")
     if len(a["per_process"]) <= 8:
         for p in a["per_process"]:
             log(f"  rank {p['rank']} worker {p['worker']}: {p['samples']} samples, {p['row_groups']} row groups, "
