@@ -44,7 +44,7 @@ def s3_server():
     Yields a :class:`monojsg.testing.LocalS3Server`; use :func:`s3_env` to point pyarrow at it.
     """
     pytest.importorskip("moto", reason="moto[server] is in the dev extra")
-    from monojsg.testing import LocalS3Server
+    from monojsg.testing.s3_server import LocalS3Server
 
     with LocalS3Server() as server:
         yield server

@@ -6,11 +6,11 @@ import pytest
 import torch
 from test_refine_model import tiny_cfg
 
+from monojsg.diagnostics.box_source import with_gt_box
+from monojsg.diagnostics.refine_eval import box_iou_2d_torch
 from monojsg.models import build_model
-from monojsg.models.box_source import with_gt_box
 from monojsg.models.cost_volume import Proposals
-from monojsg.models.fake_batch import make_fake_batch
-from monojsg.models.refine_eval import box_iou_2d_torch
+from monojsg.testing.fake_batch import make_fake_batch
 
 torch.set_num_threads(1)
 

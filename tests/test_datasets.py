@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 from monojsg.datasets import LoaderConfig, TargetBuilder, gaussian_radius
-from monojsg.datasets.testing import make_frame_record
 
 from monojsg.geometry import (
     apply_image_affine_to_uv,
@@ -17,6 +16,7 @@ from monojsg.geometry import (
     project,
 )
 from monojsg.schema import rle_to_mask
+from monojsg.testing.shards import make_frame_record
 
 torch.set_num_threads(1)
 

@@ -16,7 +16,8 @@ from monojsg.datasets import (
     rank_batches,
     rank_correlation,
 )
-from monojsg.datasets.testing import write_synthetic_shards
+
+from monojsg.testing.shards import write_synthetic_shards
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")
@@ -158,7 +159,8 @@ def _frame_id(rec, rng):
 
 def test_waymo_like_batches_mix_segments(tmp_path):
     from monojsg.datasets import ShardLoader
-    from monojsg.datasets.testing import write_segment_shards
+
+    from monojsg.testing.shards import write_segment_shards
 
     m = write_segment_shards(tmp_path, 16, 32, row_group_frames=16, width=120, height=40, per_face=2)
     segment = {f: si for si, s in enumerate(m.shards) for f in s.frame_ids}
@@ -172,7 +174,7 @@ def test_waymo_like_batches_mix_segments(tmp_path):
 
 def test_bench_loader_prints_shuffle_remote_and_floor(tmp_path):
     pytest.importorskip("moto")
-    from monojsg.datasets.bench import bench_loader
+    from monojsg.bench.loader import bench_loader
 
     lines: list[str] = []
     res = bench_loader(None, workers=1, batch_size=4, seconds=0.2, rounds=1, grow=2, cpu_samples=8, repeat=1,

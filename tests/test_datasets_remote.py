@@ -8,9 +8,9 @@ import os
 import pytest
 import torch
 from monojsg.datasets import LoaderConfig, ShardCache, ShardFrames, StreamConfig, build_loader
-from monojsg.datasets.testing import CountingProxy, upload_shards, write_synthetic_shards
 
 from monojsg.schema import Manifest, ShardError
+from monojsg.testing.shards import CountingProxy, upload_shards, write_synthetic_shards
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")

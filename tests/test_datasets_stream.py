@@ -19,10 +19,10 @@ from monojsg.datasets import (
     collate,
 )
 from monojsg.datasets.targets import normalize_batch
-from monojsg.datasets.testing import make_frame_record, write_synthetic_shards
 
 from monojsg.geometry import flip_image, noc_to_camera, project
 from monojsg.schema import SCHEMA_VERSION_KEY, Manifest, ShardEntry, ShardError, write_shard
+from monojsg.testing.shards import make_frame_record, write_synthetic_shards
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")

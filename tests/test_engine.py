@@ -18,10 +18,11 @@ from jobs import signal_when_committed
 from monojsg.preprocessing.engine import JobError, fingerprint, plan_frame_shards, run_job
 from monojsg.preprocessing.kitti import KittiFrameProcessor, preprocess_kitti, resolve_split
 from monojsg.preprocessing.kitti.pipeline import split_inputs
-from monojsg.preprocessing.waymo import SyntheticConfig, preprocess_waymo, write_synthetic_segment
+from monojsg.preprocessing.waymo import preprocess_waymo
 
 from monojsg.geometry import DataFormatError
 from monojsg.schema import Manifest
+from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]

@@ -17,8 +17,8 @@ import pytest
 from monojsg.cli import main as cli_main
 from monojsg.evaluation.kitti import evaluate_kitti, evaluate_kitti_dirs
 from monojsg.evaluation.kitti.engine import get_thresholds
-from monojsg.evaluation.kitti.synthetic import synth_dataset, write_dataset
 from monojsg.geometry import DataFormatError, KittiObjects, parse_kitti_label_lines
+from monojsg.testing.kitti_eval import synth_dataset, write_dataset
 
 
 def line(cls="Car", trunc=0.0, occ=0, box=(100.0, 100.0, 200.0, 180.0), loc=(0.0, 1.6, 20.0), ry=0.3, hwl=(1.5, 1.6, 3.9),

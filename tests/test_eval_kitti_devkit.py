@@ -11,7 +11,7 @@ the expected text has to be regenerated with the port (see docs/evaluation.md).
 from __future__ import annotations
 
 from monojsg.evaluation.kitti import evaluate_kitti_dirs
-from monojsg.evaluation.kitti.synthetic import synth_dataset, write_dataset
+from monojsg.testing.kitti_eval import synth_dataset, write_dataset
 
 PORT_REPORT = """\
 Car AP@0.70, 0.70, 0.70:

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from monojsg.bench.eval_waymo import run_benchmark, synthetic_tables
 from monojsg.cli import main
 from monojsg.evaluation.waymo import (
     WaymoEvalConfig,
@@ -18,7 +19,6 @@ from monojsg.evaluation.waymo import (
     read_box_table,
     write_box_table,
 )
-from monojsg.evaluation.waymo.bench import run_benchmark, synthetic_tables
 from monojsg.geometry import KittiObjects, write_kitti_label
 from monojsg.geometry.waymo import vehicle_to_camera, waymo_boxes_to_kitti
 from monojsg.schema import FrameRecord, Manifest, ShardEntry, write_shard

@@ -12,8 +12,8 @@ from monojsg.train.config import load_config, to_dict
 
 from monojsg.cli import main
 from monojsg.models import build_model
-from monojsg.models.fake_batch import make_fake_batch
 from monojsg.models.roi import roi_align, sample_points
+from monojsg.testing.fake_batch import make_fake_batch
 
 torch.set_num_threads(1)
 

@@ -11,8 +11,8 @@ import torch
 from monojsg.geometry import camera_to_noc, unproject
 from monojsg.models import DETECTOR_PREFIXES, BackboneConfig, HeadConfig, ModelConfig, build_model
 from monojsg.models.dla import DLA, DLASeg, load_pretrained_dla
-from monojsg.models.fake_batch import fake_batch_ground_truth, make_fake_batch, ray_box_hits
 from monojsg.models.losses import cell_centres, focal_loss, gather_at, laplacian_depth_loss, noc_losses
+from monojsg.testing.fake_batch import fake_batch_ground_truth, make_fake_batch, ray_box_hits
 
 torch.set_num_threads(1)
 

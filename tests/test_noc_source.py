@@ -6,9 +6,9 @@ import pytest
 import torch
 from test_refine_model import tiny_cfg
 
+from monojsg.diagnostics.noc_source import lidar_noc_on_grid, noc_l1, refinement_noc
 from monojsg.models import build_model
-from monojsg.models.fake_batch import make_fake_batch
-from monojsg.models.noc_source import lidar_noc_on_grid, noc_l1, refinement_noc
+from monojsg.testing.fake_batch import make_fake_batch
 
 torch.set_num_threads(1)
 

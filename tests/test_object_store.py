@@ -65,8 +65,9 @@ def test_kitti_missing_file_on_s3_names_the_key(kitti_on_s3):
 
 
 def test_waymo_v2_segment_from_s3_equals_local(s3_env, tmp_path):
-    from monojsg.preprocessing.waymo.synthetic import SyntheticConfig, write_synthetic_segment
     from monojsg.preprocessing.waymo.v2 import SegmentReader, list_segments
+
+    from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
     _, bucket = s3_env
     write_synthetic_segment(tmp_path / "v2", "training", "segA", SyntheticConfig(seed=5, num_frames=2))
@@ -110,7 +111,8 @@ def test_preprocess_kitti_s3_to_s3_byte_identical(kitti_on_s3, kitti_sample_root
 
 def test_preprocess_waymo_v2_from_s3_equals_local(s3_env, tmp_path):
     from monojsg.preprocessing.waymo.job import preprocess_waymo
-    from monojsg.preprocessing.waymo.synthetic import SyntheticConfig, write_synthetic_segment
+
+    from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
     _, bucket = s3_env
     write_synthetic_segment(tmp_path / "v2", "training", "segA", SyntheticConfig(seed=5, num_frames=3))

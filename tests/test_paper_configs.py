@@ -24,7 +24,7 @@ PAPER = {
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    testing = pytest.importorskip("monojsg.datasets.testing")
+    testing = pytest.importorskip("monojsg.testing.shards")
     root = tmp_path_factory.mktemp("paper_shards")
     # KITTI-sized (1242×375) and Waymo-FRONT-sized (1920×1280) frames
     testing.write_synthetic_shards(root / "kitti", 2, frames_per_shard=2, row_group_frames=2, seed=1, width=1242, height=375)

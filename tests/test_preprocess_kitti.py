@@ -261,7 +261,7 @@ def test_cleanup_has_no_tmp(sample_out):
 
 
 def test_bench_reports_throughput_and_rss(kitti_sample_root, tmp_path):
-    from monojsg.preprocessing.kitti.bench import bench_preprocess, format_rows
+    from monojsg.bench.preprocess_kitti import bench_preprocess, format_rows
 
     rows = bench_preprocess(kitti_sample_root, frames=6, workers=(1,), frames_per_shard=4, work_dir=tmp_path)
     (r,) = rows

@@ -1,4 +1,4 @@
-"""The 2D–3D constraint's ceiling (``monojsg.models.refine_ceiling``) and ``monojsg diagnose refine``."""
+"""The 2D–3D constraint's ceiling (``monojsg.diagnostics.refine_ceiling``) and ``monojsg diagnose refine``."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
+from monojsg.diagnostics.refine_ceiling import CEILING_ROWS, CeilingReport, format_ceiling, object_noc_points
 from monojsg.models.cost_volume import Proposals
-from monojsg.models.fake_batch import make_fake_batch
-from monojsg.models.refine_ceiling import CEILING_ROWS, CeilingReport, format_ceiling, object_noc_points
+from monojsg.testing.fake_batch import make_fake_batch
 
 torch.set_num_threads(1)
 

@@ -1,4 +1,4 @@
-"""The depth report (``monojsg.models.refine_eval``) and the batched sparse-geo constraint."""
+"""The depth report (``monojsg.diagnostics.refine_eval``) and the batched sparse-geo constraint."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from monojsg.models.refine_eval import DepthReport, format_depth_report, match_proposals
+from monojsg.diagnostics.refine_eval import DepthReport, format_depth_report, match_proposals
 
 torch.set_num_threads(1)
 

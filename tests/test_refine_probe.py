@@ -1,11 +1,11 @@
-"""The refinement network learns depth from a perfect geometric cue (monojsg.models.refine_probe)."""
+"""The refinement network learns depth from a perfect geometric cue (monojsg.diagnostics.refine_probe)."""
 
 from __future__ import annotations
 
 import torch
 
+from monojsg.diagnostics.refine_probe import learn_perfect_cue, random_scenes
 from monojsg.models.config import RefineConfig
-from monojsg.models.refine_probe import learn_perfect_cue, random_scenes
 
 torch.set_num_threads(1)
 

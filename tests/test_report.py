@@ -283,7 +283,7 @@ def _peak(shards: Path, out: Path) -> dict:
 
 
 def test_memory_flat_at_ten_times_the_data(synth_shards, tmp_path):
-    from monojsg.report.bench import repeat_shard_set
+    from monojsg.bench.report import repeat_shard_set
 
     small = repeat_shard_set(synth_shards, tmp_path / "x1", 20, frames_per_shard=8, row_group_frames=4)
     big = repeat_shard_set(synth_shards, tmp_path / "x10", 200, frames_per_shard=8, row_group_frames=4)
@@ -387,7 +387,7 @@ def test_report_on_the_kitti_samples(kitti_sample_root, tmp_path):
 
 
 def test_report_on_waymo_fixture_shards(tmp_path):
-    from monojsg.preprocessing.waymo import SyntheticConfig, write_synthetic_segment
+    from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
     root = tmp_path / "v2"
     write_synthetic_segment(root, "training", "1000000000000000001_0000_000_0020_000", SyntheticConfig(seed=0, num_frames=3))

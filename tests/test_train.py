@@ -15,7 +15,7 @@ from monojsg.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint
 from monojsg.train.config import ConfigError, ExperimentConfig, load_config, save_config
 from monojsg.train.trainer import Trainer, WarmupSchedule
 
-from monojsg.models.fake_batch import FakeBatchLoader
+from monojsg.testing.fake_batch import FakeBatchLoader
 
 torch.set_num_threads(1)
 

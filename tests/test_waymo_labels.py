@@ -12,10 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 from monojsg.preprocessing.engine import ShardTask, run_task
 from monojsg.preprocessing.noc import NEAR_PLANE
-from monojsg.preprocessing.waymo import SyntheticConfig, preprocess_waymo, write_synthetic_segment
+from monojsg.preprocessing.waymo import preprocess_waymo
 from monojsg.preprocessing.waymo.frame import CameraCalibration, WaymoLabels, frame_objects
 from monojsg.preprocessing.waymo.job import SegmentSource
-from monojsg.preprocessing.waymo.synthetic import camera_setup
 from monojsg.preprocessing.waymo.v2 import CAM, OBJ, TS, col
 
 from monojsg.cli import main
@@ -24,6 +23,7 @@ from monojsg.evaluation.waymo.metrics import effective_levels
 from monojsg.geometry import KittiObjects, read_kitti_label, write_kitti_label
 from monojsg.geometry.waymo import detection_level, kitti_boxes_to_waymo, vehicle_to_camera
 from monojsg.schema import FrameRecord, Manifest, ShardEntry, ShardReader
+from monojsg.synth.waymo import SyntheticConfig, camera_setup, write_synthetic_segment
 
 SEG = "11004685739714500220_2300_000_2320_000"
 
@@ -290,7 +290,7 @@ def test_no_lidar_warning_is_once_per_segment():
 
 
 def test_eval_refuses_shards_of_another_dataset(tmp_path, capsys):
-    from monojsg.datasets.testing import write_synthetic_shards
+    from monojsg.testing.shards import write_synthetic_shards
 
     out = tmp_path / "other"
     write_synthetic_shards(out, num_frames=2)

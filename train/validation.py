@@ -109,7 +109,7 @@ def evaluate_refinement(
     the same outputs. Returns ``{"depth": DepthReport.summary(), "ap_refined": {...}, "ap_unrefined":
     {...}, "frames": n}`` (AP|R40 scalars in percent, as :func:`evaluate`; empty without ``gt``).
     """
-    from monojsg.models.refine_eval import DepthReport
+    from monojsg.diagnostics.refine_eval import DepthReport
 
     from .trainer import move_to
 

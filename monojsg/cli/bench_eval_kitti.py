@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from monojsg.evaluation.kitti.bench import run_bench
+    from monojsg.bench.eval_kitti import run_bench
 
     if args.frames < 1 or args.objects < 1:
         print("error: --frames and --objects must be >= 1")

@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from monojsg.evaluation.waymo.bench import run_benchmark
+    from monojsg.bench.eval_waymo import run_benchmark
 
     out = run_benchmark(args.frames, args.boxes, args.mode, args.seed)
     print(out.pop("report"))

@@ -1,4 +1,4 @@
-"""``monojsg bench loader``: throughput, latency and memory of the shard loader (see monojsg.datasets.bench)."""
+"""``monojsg bench loader``: throughput, latency and memory of the shard loader (see monojsg.bench.loader)."""
 
 from __future__ import annotations
 
@@ -44,8 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from monojsg.bench.loader import bench_loader
     from monojsg.datasets import LoaderConfig, StreamConfig
-    from monojsg.datasets.bench import bench_loader
     from monojsg.schema import ShardError
 
     if args.shards is None and not args.synthetic_segments:

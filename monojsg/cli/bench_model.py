@@ -10,7 +10,7 @@ At batch 1 and 1280×384 by default: the stage-1 detector's inference (forward +
 training step (forward + loss + backward) on the CPU, and on CUDA too when a GPU is present
 (--device all, the default); peak memory as peak RSS of fresh processes on the CPU and
 torch.cuda.max_memory_allocated on CUDA. Then, unless --no-refine, the refinement's added
-inference time and memory next to the detector alone for each --k (monojsg.models.refine_bench).
+inference time and memory next to the detector alone for each --k (monojsg.bench.refine).
 Timings on a machine shared with other jobs are pessimistic.
 """
 
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from monojsg.models import bench
+    from monojsg.bench import model as bench
 
     torch.set_num_threads(args.threads)
     size = tuple(args.input_size)
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     refine_memory = None
     if not args.no_refine and not args.no_memory:
         try:
-            from monojsg.models import refine_bench
+            from monojsg.bench import refine as refine_bench
 
             refine_memory = refine_bench.peak_memory(list(args.k), size, args.threads)
         except ImportError:
@@ -63,9 +63,9 @@ def run(args: argparse.Namespace) -> int:
         results["detector"][dev] = {"timing": timing, "peak_rss_mb": memory if dev == "cpu" else None}
     if not args.no_refine:
         try:
-            from monojsg.models import refine_bench
+            from monojsg.bench import refine as refine_bench
         except ImportError:
-            print("refinement benchmark not available (monojsg.models.refine_bench missing)")
+            print("refinement benchmark not available (monojsg.bench.refine missing)")
         else:
             for dev in devices:
                 timing = refine_bench.measure(list(args.k), size, args.repeats, dev)

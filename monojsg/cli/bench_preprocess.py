@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from monojsg.preprocessing.kitti.bench import bench_preprocess, format_rows
+    from monojsg.bench.preprocess_kitti import bench_preprocess, format_rows
 
     if args.frames < 1 or min(args.workers) < 1:
         print("error: --frames and --workers must be >= 1", file=sys.stderr)

@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from monojsg.preprocessing.waymo.bench import format_result, run_benchmark
+    from monojsg.bench.preprocess_waymo import format_result, run_benchmark
 
     r = run_benchmark(frames=args.frames, frame_stride=args.frame_stride, work_dir=args.work_dir,
                       full_size=not args.small)

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from monojsg.report.bench import run_bench
+    from monojsg.bench.report import run_bench
     from monojsg.schema import ShardError
 
     if args.frames < 1:

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from monojsg.synth.bench import bench_synth, format_bench
+    from monojsg.bench.synth import bench_synth, format_bench
 
     if args.frames < 1:
         print("monojsg bench synth: error: --frames must be >= 1")

@@ -71,7 +71,7 @@ def measure(args: argparse.Namespace, amp: str | None) -> dict:
     loader = None
     h, w = (int(v) for v in cfg.data.loader.get("input_size", (384, 1280)))
     if args.fake:
-        from monojsg.models.fake_batch import make_fake_batch
+        from monojsg.testing.fake_batch import make_fake_batch
 
         k = int(cfg.data.loader.get("max_objects", 50))
         batches = [make_fake_batch(cfg.data.batch_size, h, w, max_objects=k, objects_per_image=min(k, 6), seed=s)

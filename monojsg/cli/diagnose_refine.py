@@ -50,9 +50,9 @@ def run(args: argparse.Namespace) -> int:
 
     from monojsg.datasets import ShardFrames, collate
     from monojsg.datasets.config import LoaderConfig
+    from monojsg.diagnostics.refine_ceiling import CeilingReport, format_ceiling
     from monojsg.models import build_model
     from monojsg.models.monojsg_model import detection_proposals
-    from monojsg.models.refine_ceiling import CeilingReport, format_ceiling
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 

@@ -9,7 +9,7 @@ DESCRIPTION = """\
 Trains the refinement network (no detector) on random one-car images of the synthetic default's
 input size whose NOC map is exact and whose proposals carry the true dims, yaw and projected
 centre, then reports the median |depth error| of held-out proposals before and after refinement
-(monojsg.models.refine_probe). The cue is perfect, so a cost volume the network cannot learn from
+(monojsg.diagnostics.refine_probe). The cue is perfect, so a cost volume the network cannot learn from
 here is a network problem, not a data one. One row per --variant:
 
   paper     the paper's cost volume [F(p), F(p^), p, p^] (model.refine defaults)
@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from monojsg.diagnostics.refine_probe import learn_perfect_cue
     from monojsg.models.config import RefineConfig
-    from monojsg.models.refine_probe import learn_perfect_cue
     from monojsg.train.config import ConfigError, from_dict, parse_overrides
 
     torch.set_num_threads(max(1, args.threads))

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         import numpy as np
         import onnxruntime as ort
 
-        from monojsg.models.fake_batch import make_fake_batch
+        from monojsg.testing.fake_batch import make_fake_batch
 
         batch = make_fake_batch(args.batch_size, size[0], size[1], seed=0)
         with torch.no_grad():

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         if not refine:
             print("error: --depth-report needs the refinement (a stage-2 checkpoint, without --no-refine)", file=sys.stderr)
             return 2
-        from monojsg.models.refine_eval import DepthReport
+        from monojsg.diagnostics.refine_eval import DepthReport
 
         depth_rep = DepthReport(cfg.model.refine.num_candidates, cfg.model.classes, args.match_iou)
 
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out_dir / "timing.json")
     if depth_rep is not None:
-        from monojsg.models.refine_eval import format_depth_report
+        from monojsg.diagnostics.refine_eval import format_depth_report
 
         rep = {"checkpoint": str(args.checkpoint), "shards": str(args.shards), "overrides": list(args.overrides),
                "noc_source": cfg.model.refine.noc_source, "noc_noise": cfg.model.refine.noc_noise,

@@ -161,7 +161,7 @@ class RefineConfig:
     loss_weight: float = 1.0
     #: NOC map of the cost volume: ``predicted`` (the NOC head; the method) or ``lidar`` — a
     #: DIAGNOSTIC that uses lidar at test time: the shard's lidar NOC where a lidar target exists, the
-    #: head's elsewhere (``monojsg.models.noc_source``; ``monojsg diagnose refine-curve``).
+    #: head's elsewhere (``monojsg.diagnostics.noc_source``; ``monojsg diagnose refine-curve``).
     noc_source: str = "predicted"
     #: diagnostic: Gaussian σ added to each NOC component of the cost volume's map.
     noc_noise: float = 0.0
@@ -169,7 +169,7 @@ class RefineConfig:
     noc_dropout: float = 0.0
     #: proposal geometry of the cost volume: ``predicted`` (the detector's dims, yaw, projected
     #: centre; the method) or ``gt`` — a DIAGNOSTIC that uses labels at test time: the matched GT's
-    #: (2D IoU ≥ ``iou_threshold``) (``monojsg.models.box_source``; ``monojsg diagnose refine-curve``).
+    #: (2D IoU ≥ ``iou_threshold``) (``monojsg.diagnostics.box_source``; ``monojsg diagnose refine-curve``).
     box_source: str = "predicted"
 
 

@@ -18,17 +18,17 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from monojsg.diagnostics.box_source import BOX_SOURCES, with_gt_box
+from monojsg.diagnostics.noc_source import NOC_SOURCES, lidar_noc_on_grid, noc_l1, refinement_noc
+from monojsg.diagnostics.refine_eval import box_iou_2d_torch
 from monojsg.geometry import KittiObjects, alpha_to_ry, bottom_centre, unproject
 
-from .box_source import BOX_SOURCES, with_gt_box
 from .config import ModelConfig
 from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
 from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss
-from .noc_source import NOC_SOURCES, lidar_noc_on_grid, noc_l1, refinement_noc
 from .refine import DepthRefiner
-from .refine_eval import box_iou_2d_torch
 
 #: Keys of ``forward``'s output that carry the refinement (all ``Tensor[N, ...]`` over the proposals).
 REFINE_KEYS = (

@@ -7,14 +7,13 @@ Public API::
     SegmentReader(root, split, segment).frames(stride)   # v2 → CameraFrame
     iter_segment_frames(path)                            # v1 → CameraFrame
     convert_frame(frame, split) -> FrameRecord
-    write_synthetic_segment(root, split, segment, SyntheticConfig(...))  # v2 fixture writer
 
-See ``docs/waymo.md``.
+The synthetic v2 writer (a Waymo default to try ``preprocess waymo`` on) is
+``monojsg.synth.waymo``. See ``docs/waymo.md``.
 """
 
 from .frame import CameraCalibration, CameraFrame, WaymoLabels, convert_frame, frame_objects
 from .job import SegmentSource, WaymoJobError, plan_segments, preprocess_waymo
-from .synthetic import SyntheticConfig, write_synthetic_segment
 from .v1 import decode_frame, iter_segment_frames
 from .v2 import SegmentReader, WaymoSegmentError
 
@@ -23,7 +22,6 @@ __all__ = [
     "CameraFrame",
     "SegmentReader",
     "SegmentSource",
-    "SyntheticConfig",
     "WaymoJobError",
     "WaymoLabels",
     "WaymoSegmentError",
@@ -33,5 +31,4 @@ __all__ = [
     "iter_segment_frames",
     "plan_segments",
     "preprocess_waymo",
-    "write_synthetic_segment",
 ]

@@ -23,8 +23,7 @@ import numpy as np
 
 from monojsg.geometry import noc_to_camera, project
 from monojsg.schema import ShardReader
-
-from .synthetic import SyntheticConfig, write_synthetic_segment
+from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
 #: Target of the issue: peak RSS per worker.
 RSS_TARGET_MB = 4096.0
@@ -34,7 +33,7 @@ BENCH_SEGMENT = "9000000000000000000_0000_000_0020_000"
 
 
 def _convert(root: str, out: str, split: str, stride: int) -> dict[str, Any]:
-    from .job import preprocess_waymo
+    from monojsg.preprocessing.waymo.job import preprocess_waymo
 
     return preprocess_waymo(root, out, split, frame_stride=stride, workers=1, progress=False, log=lambda m: None)
 

@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from .metrics import WaymoEvalConfig, evaluate_waymo
-from .tables import BoxTable
+from monojsg.evaluation.waymo.metrics import WaymoEvalConfig, evaluate_waymo
+from monojsg.evaluation.waymo.tables import BoxTable
 
 _SIZES = {1: (4.6, 2.0, 1.7), 2: (0.9, 0.9, 1.75), 4: (1.8, 0.7, 1.75)}
 

@@ -5,7 +5,7 @@ available or asked for):
 
 - **forward** (inference): ``model(batch)`` + decoding (``predict``), ``eval()`` and ``no_grad``;
 - **forward+backward** (one training step without the optimizer): ``model(batch)``, ``model.loss``,
-  ``backward`` on a geometrically exact batch (:func:`~monojsg.models.fake_batch.make_fake_batch`);
+  ``backward`` on a geometrically exact batch (:func:`~monojsg.testing.fake_batch.make_fake_batch`);
 
 as medians over ``repeats`` after ``warmup`` runs. Peak memory: on CUDA
 ``torch.cuda.max_memory_allocated``; on the CPU the peak RSS of a fresh child process that builds
@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from .config import HeadConfig, ModelConfig
+from monojsg.models.config import HeadConfig, ModelConfig
 
 
 def _sync(device: torch.device) -> None:
@@ -52,8 +52,8 @@ def _peak_rss_mb() -> float:
 
 
 def _setup(input_size: tuple[int, int], batch_size: int, head_conv: int, device: torch.device):
-    from . import build_model
-    from .fake_batch import make_fake_batch
+    from monojsg.models import build_model
+    from monojsg.testing.fake_batch import make_fake_batch
 
     torch.manual_seed(0)
     cfg = ModelConfig(heads=HeadConfig(head_conv=head_conv))
@@ -125,7 +125,7 @@ def cpu_peak_memory(input_size: tuple[int, int] = (384, 1280), batch_size: int =
     """Peak RSS (MB) of fresh processes: ``baseline`` (model and batch built), ``forward``, ``forward_backward``."""
     out = {}
     for mode in ("baseline", "forward", "forward_backward"):
-        code = (f"from monojsg.models.bench import _child_main; "
+        code = (f"from monojsg.bench.model import _child_main; "
                 f"_child_main({mode!r}, {input_size[0]}, {input_size[1]}, {batch_size}, {head_conv}, {threads})")  # fmt: skip
         res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
         if res.returncode != 0:

@@ -18,7 +18,7 @@ Reported: samples/s (steady state, from the first batch on), p50 / p95 batch lat
 between batches as the training loop sees them), time to the first batch, and the peak RSS of the
 main process plus its workers (sampled every 50 ms; shared pages are counted in every process, so
 the figure is an upper bound). The dataset is grown by listing the shards several times in a
-temporary manifest (:func:`monojsg.datasets.testing.repeated_manifest`) to show that memory does
+temporary manifest (:func:`monojsg.testing.shards.repeated_manifest`) to show that memory does
 not grow with its size.
 """
 
@@ -37,15 +37,29 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from monojsg.datasets.config import LoaderConfig, StreamConfig
+from monojsg.datasets.dataset import ShardStream
+from monojsg.datasets.loader import ShardLoader
+from monojsg.datasets.plan import (
+    distinct_per_batch,
+    epoch_sequence,
+    max_open,
+    positions,
+    rank_correlation,
+    worker_batches,
+)
+from monojsg.datasets.targets import (
+    LOADER_COLUMNS,
+    TargetBuilder,
+    decode_image,
+    finish_batch,
+    fit_scale,
+    pad_image,
+    resize_image,
+)
+from monojsg.datasets.transport import collate
 from monojsg.schema import FrameRecord, Manifest
-
-from .config import LoaderConfig, StreamConfig
-from .dataset import ShardStream
-from .loader import ShardLoader
-from .plan import distinct_per_batch, epoch_sequence, max_open, positions, rank_correlation, worker_batches
-from .targets import LOADER_COLUMNS, TargetBuilder, decode_image, finish_batch, fit_scale, pad_image, resize_image
-from .testing import CountingProxy, repeated_manifest, write_segment_shards
-from .transport import collate
+from monojsg.testing.shards import CountingProxy, repeated_manifest, write_segment_shards
 
 
 class DecodeOnly:
@@ -509,7 +523,7 @@ class _RemoteShards:
 
     def __enter__(self) -> _RemoteShards:
         from monojsg import storage
-        from monojsg.testing import LocalS3Server, patched_env
+        from monojsg.testing.s3_server import LocalS3Server, patched_env
 
         self._stack = contextlib.ExitStack()
         self.server = self._stack.enter_context(LocalS3Server())

@@ -30,8 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from monojsg import storage
-
-from .pipeline import IMAGE_EXTENSIONS, resolve_root
+from monojsg.preprocessing.kitti.pipeline import IMAGE_EXTENSIONS, resolve_root
 
 _PARTS = {"image_2": None, "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
 
@@ -143,7 +142,7 @@ def bench_preprocess(
             stores.append(("uri", out_dir))
         server = None
         if local_s3:
-            from monojsg.testing import LocalS3Server, patched_env
+            from monojsg.testing.s3_server import LocalS3Server, patched_env
 
             server = stack.enter_context(LocalS3Server())
             stack.enter_context(patched_env(server.env()))  # the job processes inherit the endpoint and credentials

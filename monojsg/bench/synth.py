@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import constants as C
-from .generate import TRAINING, generate_kitti, synth_frame, write_frame
+from monojsg.synth import constants as C
+from monojsg.synth.generate import TRAINING, generate_kitti, synth_frame, write_frame
 
 #: The issue-3 target: frames per second per worker at 1242×375.
 TARGET_FRAMES_PER_S = 2.0

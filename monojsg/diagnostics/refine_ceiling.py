@@ -7,7 +7,7 @@ of those four inputs and by how many pixels carry them. :class:`CeilingReport` m
 on a trained detector, without training a refiner:
 
 1. Take each detection proposal (top-K) matched to a GT box (2D IoU ≥ 0.5, as
-   :class:`~monojsg.models.refine_eval.DepthReport`).
+   :class:`~monojsg.diagnostics.refine_eval.DepthReport`).
 2. Take the GT object's lidar NOC cells from the loader's NOC target map — at stride 1 these are
    (nearly) the per-point lidar NOC at their own pixels; at the model's stride 4 they are the cells
    the NOC head is trained on.
@@ -33,12 +33,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from monojsg.diagnostics.refine_eval import DEFAULT_IOU_THRESHOLD, match_proposals
 from monojsg.geometry import wrap_angle
-
-from .cost_volume import Proposals, candidate_centres, project_noc_candidates
-from .losses import cell_centres
-from .refine_eval import DEFAULT_IOU_THRESHOLD, match_proposals
-from .roi import sample_points
+from monojsg.models.cost_volume import Proposals, candidate_centres, project_noc_candidates
+from monojsg.models.losses import cell_centres
+from monojsg.models.roi import sample_points
 
 #: Inputs of the constraint that a row takes from the detector instead of the GT.
 CEILING_INPUTS = ("noc", "dims", "yaw", "centre")

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .losses import valid_object_map
+from monojsg.models.losses import valid_object_map
 
 #: ``model.refine.noc_source`` values.
 NOC_SOURCES = ("predicted", "lidar")

@@ -49,8 +49,8 @@ def run_bench(
     galleries (:func:`build_report` minus the tables). Returns the timings."""
     import pyarrow as pa
 
-    from .build import build_report
-    from .scan import scan_shard_set
+    from monojsg.report.build import build_report
+    from monojsg.report.scan import scan_shard_set
 
     pa.set_cpu_count(1)
     pa.set_io_thread_count(1)

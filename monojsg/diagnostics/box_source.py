@@ -21,7 +21,7 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from .cost_volume import Proposals
+from monojsg.models.cost_volume import Proposals
 
 #: ``model.refine.box_source`` values.
 BOX_SOURCES = ("predicted", "gt")

@@ -35,11 +35,16 @@ from monojsg.geometry.waymo import (
     waymo_box_corners_camera,
     waymo_boxes_to_kitti,
 )
-
-from ..noc import box_image_polygon
-from .frame import CAMERA_NAMES, box_image_extent
-from .range_image import LASER_NAMES, TOP, LaserCalibration, column_azimuths, row_inclinations
-from .v2 import CAM, LASER, OBJ, SEG, TS, col
+from monojsg.preprocessing.noc import box_image_polygon
+from monojsg.preprocessing.waymo.frame import CAMERA_NAMES, box_image_extent
+from monojsg.preprocessing.waymo.range_image import (
+    LASER_NAMES,
+    TOP,
+    LaserCalibration,
+    column_azimuths,
+    row_inclinations,
+)
+from monojsg.preprocessing.waymo.v2 import CAM, LASER, OBJ, SEG, TS, col
 
 #: Real lidar resolutions and ranges (Waymo paper; format note §1.4).
 FULL_LIDARS = {"TOP": (64, 2650, 75.0), "FRONT": (200, 600, 20.0), "SIDE_LEFT": (200, 600, 20.0),

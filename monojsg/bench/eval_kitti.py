@@ -6,8 +6,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from .evaluate import evaluate_kitti, read_kitti_dirs
-from .synthetic import synth_dataset, write_dataset
+from monojsg.evaluation.kitti.evaluate import evaluate_kitti, read_kitti_dirs
+from monojsg.testing.kitti_eval import synth_dataset, write_dataset
 
 #: Frames of the standard KITTI val split (3DOP split, 3,769 frames).
 KITTI_VAL_FRAMES = 3769

@@ -33,11 +33,10 @@ from monojsg.geometry import (
     project_box_corners,
     unproject,
 )
-
-from .config import RefineConfig
-from .cost_volume import Proposals, depth_step
-from .losses import laplacian_depth_loss
-from .refine import DepthRefiner
+from monojsg.models.config import RefineConfig
+from monojsg.models.cost_volume import Proposals, depth_step
+from monojsg.models.losses import laplacian_depth_loss
+from monojsg.models.refine import DepthRefiner
 
 #: KITTI P2 (training/calib/000000.txt) scaled by 1/3: the synthetic default's 416×128 input.
 P2_THIRD = [[240.5126, 0.0, 203.1864, 14.95243], [0.0, 240.5126, 57.618, 0.0721264], [0.0, 0.0, 1.0, 0.002745884]]

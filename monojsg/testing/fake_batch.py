@@ -26,8 +26,7 @@ from monojsg.geometry import (
     ry_to_alpha,
     unproject,
 )
-
-from .config import DEFAULT_CLASS_MEAN_DIMS, DEFAULT_CLASSES
+from monojsg.models.config import DEFAULT_CLASS_MEAN_DIMS, DEFAULT_CLASSES
 
 #: KITTI P2 of sequence 0000 (training/calib/000000.txt) at 1242×375; scaled to the requested size.
 KITTI_P2 = np.array(

@@ -1,6 +1,6 @@
 """Benchmark of the refinement's added inference time and memory next to the detector alone.
 
-``python -m monojsg.models.refine_bench [--k 20 50] [--threads 1] [--repeats 5]`` (and the
+``python -m monojsg.bench.refine [--k 20 50] [--threads 1] [--repeats 5]`` (and the
 refinement section of ``monojsg bench model``) times, at batch 1 and 1280×384 by default:
 
 - the detector alone: ``CenterNet3D.forward`` + decoding (what ``--no-refine`` runs);
@@ -47,8 +47,8 @@ def measure(
     refine_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Median ms of the detector alone and of the refinement for each K (same model, same input)."""
-    from .config import ModelConfig, RefineConfig
-    from .monojsg_model import MonoJSG
+    from monojsg.models.config import ModelConfig, RefineConfig
+    from monojsg.models.monojsg_model import MonoJSG
 
     dev = torch.device(device)
     cfg = ModelConfig(refine=RefineConfig(enabled=True, **(refine_overrides or {})))
@@ -99,7 +99,7 @@ def _child_peak(k: int, input_size: tuple[int, int], threads: int) -> float:
     code = (
         "import torch, sys, json\n"
         f"torch.set_num_threads({threads})\n"
-        "from monojsg.models.refine_bench import _run_once, _peak_rss_mb\n"
+        "from monojsg.bench.refine import _run_once, _peak_rss_mb\n"
         f"_run_once({k}, {tuple(input_size)!r})\n"
         "print(json.dumps(_peak_rss_mb()))\n"
     )
@@ -108,8 +108,8 @@ def _child_peak(k: int, input_size: tuple[int, int], threads: int) -> float:
 
 
 def _run_once(k: int, input_size: tuple[int, int]) -> None:
-    from .config import ModelConfig, RefineConfig
-    from .monojsg_model import MonoJSG
+    from monojsg.models.config import ModelConfig, RefineConfig
+    from monojsg.models.monojsg_model import MonoJSG
 
     cfg = ModelConfig(refine=RefineConfig(enabled=True, top_k=max(k, 1)))
     model = MonoJSG(cfg).eval()
