@@ -1,4 +1,4 @@
-"""Training / validation loaders from the config (``monojsg.datasets`` shard loader)."""
+"""Training / validation loaders from the config (``monojsg.datasets`` shard loader) and their batches on the device."""
 
 from __future__ import annotations
 
@@ -69,3 +69,13 @@ def build_loader(cfg: ExperimentConfig, split: str, dist_info: DistInfo) -> Any:
                                   shuffle=False, seed=cfg.seed, rank=0, world_size=1, augment=False,
                                   drop_last=False, stream=val_stream, device=device)  # fmt: skip
     raise ValueError(f"unknown split {split!r}")
+
+
+def move_to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
+    """The batch's tensors on ``device``: non-blocking copies (the shard loader pins its batches on
+    CUDA), the image in channels-last layout when asked."""
+    if device.type != "cpu":
+        batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    if channels_last and torch.is_tensor(batch.get("image")) and batch["image"].dim() == 4:
+        batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
+    return batch

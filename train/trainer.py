@@ -39,6 +39,7 @@ from .checkpoint import (
     set_rng_state,
 )
 from .config import ExperimentConfig, OptimConfig, save_config, to_dict
+from .data import move_to
 
 #: Validation scalars printed on the console (all of them go to log.jsonl / TensorBoard).
 HEADLINE_VAL_KEYS = ("val/frames", "val/detections", "val/Car_bev_moderate_R40_loose", "val/Car_3d_moderate_R40_loose",
@@ -119,16 +120,6 @@ def resolve_channels_last(mode: bool | str, device: torch.device) -> bool:
     if mode not in ("auto", "on", "off"):
         raise ValueError(f"train.channels_last must be auto, on or off, got {mode!r}")
     return mode == "on" or (mode == "auto" and device.type == "cuda")
-
-
-def move_to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
-    """The batch's tensors on ``device``: non-blocking copies (the shard loader pins its batches on
-    CUDA), the image in channels-last layout when asked."""
-    if device.type != "cpu":
-        batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
-    if channels_last and torch.is_tensor(batch.get("image")) and batch["image"].dim() == 4:
-        batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
-    return batch
 
 
 def build_initialised_model(cfg: ExperimentConfig, log=print) -> nn.Module:

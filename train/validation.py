@@ -18,6 +18,8 @@ import torch
 
 from monojsg.geometry import KittiObjects, write_kitti_label
 
+from .data import move_to
+
 
 def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = None) -> dict[str, KittiObjects]:
     """Per-frame GT objects (every labelled class, original image coordinates) from a shard directory."""
@@ -38,8 +40,6 @@ def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = Non
 
 def predict_loader(model, loader, device: torch.device, max_frames: int | None = None) -> dict[str, KittiObjects]:
     """``{frame_id: detections}`` over a loader (this rank's share)."""
-    from .trainer import move_to
-
     dets: dict[str, KittiObjects] = {}
     for batch in loader:
         batch = move_to(batch, device)
@@ -110,8 +110,6 @@ def evaluate_refinement(
     {...}, "frames": n}`` (AP|R40 scalars in percent, as :func:`evaluate`; empty without ``gt``).
     """
     from monojsg.diagnostics.refine_eval import DepthReport
-
-    from .trainer import move_to
 
     model.eval()
     report = DepthReport(model.cfg.refine.num_candidates, model.cfg.classes, iou_threshold)
