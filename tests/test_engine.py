@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import pytest
-from jobs import signal_when_committed
 from monojsg.preprocessing.engine import JobError, fingerprint, plan_frame_shards, run_job
 from monojsg.preprocessing.kitti import KittiFrameProcessor, preprocess_kitti, resolve_split
 from monojsg.preprocessing.kitti.pipeline import split_inputs
@@ -23,6 +22,7 @@ from monojsg.preprocessing.waymo import preprocess_waymo
 from monojsg.geometry import DataFormatError
 from monojsg.schema import Manifest
 from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
+from monojsg.testing.jobs import signal_when_committed
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]

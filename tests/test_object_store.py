@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jobs import signal_when_committed
 
 from monojsg import storage
 from monojsg.schema import records_to_table
+from monojsg.testing.jobs import signal_when_committed
 
 
 def upload_tree(local: Path, uri: str, parts: tuple[str, ...] | None = None) -> list[str]:

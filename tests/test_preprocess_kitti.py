@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jobs import signal_when_committed
 from monojsg.preprocessing.engine import JobError
 from monojsg.preprocessing.kitti import inspect_image, preprocess_kitti, resolve_split
 
 from monojsg.cli import main as cli_main
 from monojsg.geometry import DataFormatError, noc_to_camera, project
 from monojsg.schema import Manifest, ShardReader, rle_to_mask
+from monojsg.testing.jobs import signal_when_committed
 
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]
 SUBDIRS = {"image_2": ".png", "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}

@@ -70,7 +70,7 @@ def test_refine_curve_smoke_and_resume(shards, tmp_path, capsys):
 def test_refine_curve_points_per_box_source():
     import argparse
 
-    from monojsg.cli.diagnose_refine_curve import _points
+    from monojsg.cli.diagnose.refine_curve import _points
 
     args = argparse.Namespace(noise=[0.0, 0.1], dropout=0.0, no_predicted=False, box_source=["predicted", "gt"])
     pts = _points(args)

@@ -1,0 +1,1 @@
+"""``monojsg bench …``: the benchmark commands (argument parsing; the benchmarks are in monojsg.bench)."""

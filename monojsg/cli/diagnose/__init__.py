@@ -1,0 +1,1 @@
+"""``monojsg diagnose …``: the diagnostic commands (argument parsing; the instruments are in monojsg.diagnostics)."""
