@@ -7,7 +7,8 @@ import torch
 from test_refine_model import tiny_cfg
 
 from monojsg.diagnostics.box_source import with_gt_box
-from monojsg.diagnostics.refine_eval import box_iou_2d_torch
+from monojsg.diagnostics.test_time import from_config
+from monojsg.geometry.iou import box_iou_2d_torch
 from monojsg.models import build_model
 from monojsg.models.cost_volume import Proposals
 from monojsg.testing.fake_batch import make_fake_batch
@@ -42,6 +43,7 @@ def test_gt_box_replaces_dims_yaw_and_centre_of_the_matched_proposals_only():
     torch.manual_seed(3)
     out_pred, p_pred = _capture(model)
     cfg.refine.box_source = "gt"
+    model.test_time_inputs = from_config(cfg.refine)  # the diagnostics' input, plugged in as the CLI does
     torch.manual_seed(3)
     out_gt, p_gt = _capture(model)
     # the same proposals (2D boxes, depth prior, σ) and the same targets: only the placing geometry moved
@@ -71,7 +73,7 @@ def test_gt_box_needs_labels_and_a_known_value():
     batch = make_fake_batch(1, 64, 128, seed=1)
     cfg = tiny_cfg(top_k=3)
     cfg.refine.box_source = "gt"
-    model = build_model(cfg).eval()
+    model = build_model(cfg, from_config(cfg.refine)).eval()
     unlabelled = {k: v for k, v in batch.items() if k not in ("mask", "boxes2d")}
     with pytest.raises(KeyError, match="box_source=gt needs shards with labels"):
         with torch.no_grad():
@@ -83,5 +85,7 @@ def test_gt_box_needs_labels_and_a_known_value():
     with pytest.raises(KeyError, match="labels"):
         with_gt_box(props, {"dims": batch["dims"]}, torch.zeros(n, dtype=torch.long), torch.ones(n, dtype=torch.bool))
     cfg.refine.box_source = "oracle"
+    with pytest.raises(ValueError, match="box_source must be one of"):
+        from_config(cfg.refine)
     with pytest.raises(ValueError, match="box_source"):
         build_model(cfg)

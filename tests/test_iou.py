@@ -13,6 +13,7 @@ from monojsg.geometry.iou import (
     bev_iou,
     box_ioa_2d,
     box_iou_2d,
+    box_iou_2d_torch,
     iou_3d,
     kitti_bev_rects,
     kitti_boxes3d,
@@ -30,6 +31,21 @@ def test_box_iou_2d_devkit_convention_no_plus_one():
     np.testing.assert_allclose(iou[0], [25 / 175, 0.0, 1.0, 4 / 100])  # touching edges → 0 (iw = 0)
     np.testing.assert_allclose(box_ioa_2d(b, a)[:, 0], [0.25, 0.0, 1.0, 1.0])
     np.testing.assert_allclose(box_iou_2d(b, b[[1, 0, 3, 2]], aligned=True), [25 / 175, 25 / 175, 0.04, 0.04])
+
+
+def test_box_iou_2d_torch_twin_matches_numpy():
+    import torch
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 100, (40, 2))
+    a = np.concatenate([xy, xy + rng.uniform(0.5, 30, (40, 2))], 1)
+    b = np.concatenate([a[:10], a[10:30] + rng.normal(0, 5, (20, 4)), [[0.0, 0.0, 10.0, 10.0], [10.0, 0.0, 20.0, 10.0]]])
+    got = box_iou_2d_torch(torch.as_tensor(a), torch.as_tensor(b))
+    assert got.dtype == torch.float64 and got.shape == (40, 32)
+    np.testing.assert_allclose(got.numpy(), box_iou_2d(a, b), rtol=0, atol=1e-12)
+    got32 = box_iou_2d_torch(torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b))  # b follows a's dtype
+    assert got32.dtype == torch.float32
+    np.testing.assert_allclose(got32.numpy(), box_iou_2d(a, b), atol=1e-5)
 
 
 def test_rotated_hand_computed():

@@ -6,8 +6,10 @@ import pytest
 import torch
 from test_refine_model import tiny_cfg
 
-from monojsg.diagnostics.noc_source import lidar_noc_on_grid, noc_l1, refinement_noc
+from monojsg.diagnostics.noc_source import NocInput, refinement_noc
+from monojsg.diagnostics.test_time import from_config
 from monojsg.models import build_model
+from monojsg.models.losses import lidar_noc_on_grid, noc_l1
 from monojsg.testing.fake_batch import make_fake_batch
 
 torch.set_num_threads(1)
@@ -57,8 +59,10 @@ def test_monojsg_uses_the_lidar_noc_in_the_cost_volume_and_logs_its_quality():
     with torch.no_grad():
         pred = model(batch)
         cfg.refine.noc_source = "lidar"
+        model.test_time_inputs = from_config(cfg.refine)  # the diagnostics' input, plugged in as the CLI does
         lid = model(batch)
         cfg.refine.noc_noise = 0.1
+        model.test_time_inputs = from_config(cfg.refine)
         noisy = model(batch)
     assert float(pred["refine_noc_l1"][0]) == pytest.approx(float(pred["head_noc_l1"][0]))
     assert float(lid["refine_noc_l1"][0]) == 0.0 and float(lid["head_noc_l1"][0]) > 0
@@ -70,6 +74,7 @@ def test_monojsg_uses_the_lidar_noc_in_the_cost_volume_and_logs_its_quality():
     outs = []
     for source in ("predicted", "lidar"):
         cfg.refine.noc_source, cfg.refine.noc_noise = source, 0.0
+        model.test_time_inputs = from_config(cfg.refine)
         torch.manual_seed(1)
         with torch.no_grad():
             o = model(batch)
@@ -77,7 +82,23 @@ def test_monojsg_uses_the_lidar_noc_in_the_cost_volume_and_logs_its_quality():
     assert outs[0].numel() > 0 and (outs[0] - outs[1]).abs().max() > 1e-5
     _, terms = model.loss(model(batch), batch)
     assert {"refine_noc_l1", "head_noc_l1"} <= set(terms)
-    with pytest.raises(ValueError, match="noc_source"):
-        cfg2 = tiny_cfg(top_k=5)
-        cfg2.refine.noc_source = "stereo"
+    cfg2 = tiny_cfg(top_k=5)
+    cfg2.refine.noc_source = "stereo"
+    with pytest.raises(ValueError, match="noc_source must be one of"):
+        from_config(cfg2.refine)
+    with pytest.raises(ValueError, match="noc_source"):  # a diagnostic key with no input plugged in is refused
         build_model(cfg2)
+    cfg2.refine.noc_source, cfg2.refine.noc_dropout = "predicted", 1.5
+    with pytest.raises(ValueError, match="noc_dropout"):
+        from_config(cfg2.refine)
+
+
+def test_from_config_gives_no_input_for_the_method_and_the_asked_ones_in_order():
+    cfg = tiny_cfg(top_k=5)
+    assert from_config(cfg.refine) == () and cfg.refine.test_time_settings() == {}
+    cfg.refine.box_source, cfg.refine.noc_noise = "gt", 0.2
+    inputs = from_config(cfg.refine)
+    assert [x.name for x in inputs] == ["box=gt", "noc=predicted,noise=0.2,dropout=0"]
+    assert inputs[1] == NocInput("predicted", 0.2, 0.0)
+    cfg.refine.enabled = False
+    assert from_config(cfg.refine) == ()  # the detector alone has no refinement to feed

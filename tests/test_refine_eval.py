@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from monojsg.diagnostics.refine_eval import DepthReport, format_depth_report, match_proposals
+from monojsg.diagnostics.refine_eval import DepthReport, format_depth_report
+from monojsg.models.matching import match_proposals
 
 torch.set_num_threads(1)
 
@@ -34,7 +35,7 @@ def _outputs_and_batch():
 
 def test_match_proposals_within_the_image():
     out, batch = _outputs_and_batch()
-    gi, iou, matched = match_proposals(out["refine_box2d"][:4], out["refine_batch_idx"][:4], batch["boxes2d"], batch["mask"])
+    gi, iou, matched = match_proposals(out["refine_box2d"][:4], out["refine_batch_idx"][:4], batch["boxes2d"], batch["mask"], 0.5)
     assert gi[[0, 1, 3]].tolist() == [0, 1, 0]
     assert matched.tolist() == [True, True, False, True]
     assert iou[0] == pytest.approx(0.9) and iou[1] == pytest.approx(0.9) and iou[3] == pytest.approx(1.0)

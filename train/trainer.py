@@ -122,14 +122,15 @@ def resolve_channels_last(mode: bool | str, device: torch.device) -> bool:
     return mode == "on" or (mode == "auto" and device.type == "cuda")
 
 
-def build_initialised_model(cfg: ExperimentConfig, log=print) -> nn.Module:
+def build_initialised_model(cfg: ExperimentConfig, log=print, test_time_inputs: Iterable = ()) -> nn.Module:
     """``build_model`` + the weight files named in the config (``backbone.pretrained``, ``init_from``).
 
-    Models never read files; this is where they are read.
+    Models never read files; this is where they are read. ``test_time_inputs``: the refinement's
+    controlled inputs (:mod:`monojsg.models.test_time`), handed to ``build_model``.
     """
     mc = cfg.model
     torch.manual_seed(cfg.seed)
-    model = build_model(mc)
+    model = build_model(mc, test_time_inputs)
     if mc.backbone.pretrained:
         from .checkpoint import CheckpointError
 
@@ -165,6 +166,8 @@ class Trainer:
         val_gt: ``{frame_id: KittiObjects}`` ground truth in original image coordinates for the
             validation hook (built from ``cfg.data.val_shards`` when not given).
         callbacks: ``f(trainer, iteration, record)`` called after every logged iteration (tests).
+        test_time_inputs: the refinement's controlled inputs (:mod:`monojsg.models.test_time`;
+            the command line builds them from ``model.refine`` with the diagnostics).
     """
 
     def __init__(
@@ -177,8 +180,10 @@ class Trainer:
         val_gt: dict | None = None,
         device: str | torch.device | None = None,
         callbacks: list | None = None,
+        test_time_inputs: Iterable = (),
     ) -> None:
         self.cfg = cfg
+        self.test_time_inputs = tuple(test_time_inputs)
         self.work_dir = Path(work_dir)
         self.dist = distr.current()
         if device is None:
@@ -221,7 +226,7 @@ class Trainer:
         if self.device.type == "cuda":
             # cudnn autotuning picks the fastest kernels per input shape; determinism needs it off
             torch.backends.cudnn.benchmark = bool(tc.cudnn_benchmark and not tc.deterministic)
-        self.model = build_initialised_model(cfg, self._print).to(self.device)
+        self.model = build_initialised_model(cfg, self._print, self.test_time_inputs).to(self.device)
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)  # 4-D weights only
         if tc.compile:

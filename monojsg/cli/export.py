@@ -59,6 +59,10 @@ def run(args: argparse.Namespace) -> int:
     if size[0] % 32 or size[1] % 32:
         print(f"error: input size {size}: H and W must be multiples of 32 (DLA-34)", file=sys.stderr)
         return 2
+    if cfg.model.refine.enabled and cfg.model.refine.test_time_settings():
+        print(f"error: model.refine {cfg.model.refine.test_time_settings()} are diagnostics (test-time inputs that read "
+              "lidar or labels); export takes the method's own NOC and boxes", file=sys.stderr)  # fmt: skip
+        return 2
     model = build_model(cfg.model)
     load_model_weights(model, ckpt["model"], args.checkpoint)
     model.eval()

@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     from monojsg.datasets import ShardFrames, collate
     from monojsg.datasets.config import LoaderConfig
+    from monojsg.diagnostics.test_time import from_config
     from monojsg.geometry import write_kitti_label
     from monojsg.models import build_model
     from monojsg.schema import ShardError
@@ -100,7 +101,11 @@ def run(args: argparse.Namespace) -> int:
     if args.no_refine:
         cfg.model.refine.enabled = False
     refine = cfg.model.refine.enabled
-    model = build_model(cfg.model)
+    try:
+        model = build_model(cfg.model, from_config(cfg.model.refine))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     report = load_model_weights(model, ckpt["model"], args.checkpoint)
     if refine and any(k.startswith("refiner.") for k in report["missing"]):
         print(f"warning: {args.checkpoint} has no trained refinement weights (stage-1 checkpoint?)", file=sys.stderr)

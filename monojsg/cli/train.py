@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from monojsg.diagnostics.test_time import from_config
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError
     from monojsg.train.config import ConfigError, load_config
@@ -70,9 +71,14 @@ def run(args: argparse.Namespace) -> int:
         if not resume.is_file():
             print(f"error: --resume: {resume} not found", file=sys.stderr)
             return 2
+    try:
+        test_time_inputs = from_config(cfg.model.refine)  # the diagnostics' controlled inputs, if asked for
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     info = init_distributed()
     try:
-        summary = Trainer(cfg, work_dir).fit(resume=resume)
+        summary = Trainer(cfg, work_dir, test_time_inputs=test_time_inputs).fit(resume=resume)
     except (ConfigError, CheckpointError, ShardError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -12,16 +12,19 @@ detector's dims are 7–20 % off on the synthetic default (``docs/refinement.md`
   the others keep the detector's. The depth prior ẑ, σ_z and the 2D box (the ROI) stay the
   proposal's, so the refinement still has to find the depth. **This uses labels at test time**: a
   measuring device, never a result to report.
+
+:class:`GtBoxInput` is the test-time input (:mod:`monojsg.models.test_time`) that does this.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 
 from monojsg.models.cost_volume import Proposals
+from monojsg.models.test_time import RefineInputs
 
 #: ``model.refine.box_source`` values.
 BOX_SOURCES = ("predicted", "gt")
@@ -48,3 +51,15 @@ def with_gt_box(props: Proposals, batch: dict, gt_index: Tensor, valid: Tensor) 
     ry = torch.where(valid, batch["boxes3d"][b, g, 6].to(props.ry), props.ry)
     uv = torch.where(v, batch["center_3d"][b, g].to(props.centre_uv), props.centre_uv)
     return replace(props, dims=dims, ry=ry, centre_uv=uv)
+
+
+@dataclass(frozen=True)
+class GtBoxInput:
+    """The test-time input that places the matched proposals' NOC with their GT box (:func:`with_gt_box`)."""
+
+    name: str = "box=gt"
+
+    def __call__(self, inputs: RefineInputs, batch: dict) -> RefineInputs:
+        if inputs.gt_index is None or inputs.matched is None:
+            raise KeyError("model.refine.box_source=gt needs shards with labels (mask, boxes2d missing)")
+        return replace(inputs, proposals=with_gt_box(inputs.proposals, batch, inputs.gt_index, inputs.matched))

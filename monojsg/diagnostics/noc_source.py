@@ -12,42 +12,24 @@ the cost volume sees (the detector's own NOC head and its losses are untouched):
 - ``noc_noise`` σ: Gaussian noise on each NOC component of every cell;
 - ``noc_dropout`` p: the share of cells whose NOC is replaced by a uniform value in [−1, 1]³.
 
-:func:`noc_l1` measures a map against the lidar targets (mean |Δ| per component over the lidar
-cells): the x axis of ``monojsg diagnose refine-curve``.
+:class:`NocInput` is the test-time input (:mod:`monojsg.models.test_time`) that does this; with
+``lidar`` the lidar cells also become the cost volume's NOC confidence. The model measures the map
+it was given against the lidar targets (:func:`monojsg.models.losses.noc_l1`, mean |Δ| per component
+over the lidar cells): the x axis of ``monojsg diagnose refine-curve``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from monojsg.models.losses import valid_object_map
+from monojsg.models.losses import lidar_noc_on_grid
+from monojsg.models.test_time import RefineInputs
 
 #: ``model.refine.noc_source`` values.
 NOC_SOURCES = ("predicted", "lidar")
-
-
-def lidar_noc_on_grid(batch: dict, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """The batch's lidar NOC targets on a ``size = (h, w)`` grid: ``(noc [B, 3, h, w], cells [B, 1, h, w] bool)``.
-
-    Only cells of valid objects (``noc_obj`` in ``mask``) count. A different grid is reached by a
-    mask-normalised bilinear resampling (the value is the weighted mean of the lidar cells only).
-
-    Raises:
-        KeyError naming the missing keys when the batch carries no lidar NOC targets.
-    """
-    missing = [k for k in ("noc_map", "noc_mask", "noc_obj", "mask") if k not in batch]
-    if missing:
-        raise KeyError(f"model.refine.noc_source=lidar needs shards with lidar NOC targets and labels ({missing} missing)")
-    target = batch["noc_map"].float()
-    cells = ((batch["noc_mask"][:, :1] > 0) & valid_object_map(batch["noc_obj"], batch["mask"])[:, None]).float()
-    if tuple(target.shape[-2:]) != tuple(size):
-        num = F.interpolate(target * cells, size=size, mode="bilinear", align_corners=False)
-        den = F.interpolate(cells, size=size, mode="bilinear", align_corners=False)
-        ok = den > 0.25  # at least a quarter of the bilinear weight on lidar cells
-        return torch.where(ok, num / den.clamp(min=1e-6), torch.zeros_like(num)), ok
-    return target, cells > 0
 
 
 def refinement_noc(
@@ -69,7 +51,7 @@ def refinement_noc(
         raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {source!r}")
     noc = pred.float()
     if source == "lidar":
-        lidar, cells = lidar_noc_on_grid(batch, tuple(pred.shape[-2:]))
+        lidar, cells = _lidar(batch, tuple(pred.shape[-2:]))
         noc = torch.where(cells.to(noc.device), lidar.to(noc.device), noc)
     if noise > 0:
         noc = noc + noise * torch.randn(noc.shape, generator=generator, device=noc.device)
@@ -81,14 +63,38 @@ def refinement_noc(
     return noc
 
 
-def noc_l1(noc: Tensor, batch: dict) -> tuple[Tensor, Tensor]:
-    """``(sum, count)`` of the per-cell mean |noc − lidar target| over the lidar cells of valid objects,
-    on the grid of ``noc`` (zeros when the batch has no lidar targets)."""
+def _lidar(batch: dict, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
     try:
-        target, cells = lidar_noc_on_grid(batch, tuple(noc.shape[-2:]))
-    except KeyError:
-        z = noc.new_zeros(())
-        return z, z
-    cells = cells[:, 0].to(noc.device)
-    err = (noc.float() - target.to(noc.device)).abs().mean(1)
-    return (err * cells).sum(), cells.sum().to(err.dtype)
+        return lidar_noc_on_grid(batch, size)
+    except KeyError as exc:
+        raise KeyError(f"model.refine.noc_source=lidar needs shards with lidar NOC targets and labels ({exc.args[0]})") from None
+
+
+@dataclass(frozen=True)
+class NocInput:
+    """The test-time input that replaces the cost volume's NOC map (:func:`refinement_noc`).
+
+    The map it returns is detached (the refinement loss does not reach the NOC head through it);
+    with ``source="lidar"`` the lidar cells become the NOC confidence (``noc_weight``).
+    """
+
+    source: str = "predicted"
+    noise: float = 0.0
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.source not in NOC_SOURCES:
+            raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {self.source!r}")
+        if self.noise < 0 or not 0 <= self.dropout <= 1:
+            raise ValueError(f"model.refine.noc_noise must be >= 0 and noc_dropout in [0, 1] (got {self.noise}, {self.dropout})")
+
+    @property
+    def name(self) -> str:
+        return f"noc={self.source},noise={self.noise:g},dropout={self.dropout:g}"
+
+    def __call__(self, inputs: RefineInputs, batch: dict) -> RefineInputs:
+        noc = refinement_noc(inputs.noc.detach(), batch, self.source, self.noise, self.dropout)
+        weight = inputs.noc_weight
+        if self.source == "lidar":  # the lidar cells are the cost volume's NOC confidence
+            weight = _lidar(batch, tuple(noc.shape[-2:]))[1].to(noc.device, noc.dtype)
+        return replace(inputs, noc=noc, noc_weight=weight)

@@ -33,10 +33,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from monojsg.diagnostics.refine_eval import DEFAULT_IOU_THRESHOLD, match_proposals
+from monojsg.diagnostics.refine_eval import DEFAULT_IOU_THRESHOLD
 from monojsg.geometry import wrap_angle
 from monojsg.models.cost_volume import Proposals, candidate_centres, project_noc_candidates
 from monojsg.models.losses import cell_centres
+from monojsg.models.matching import match_proposals
 from monojsg.models.roi import sample_points
 
 #: Inputs of the constraint that a row takes from the detector instead of the GT.

@@ -10,7 +10,8 @@ change of the median, the fraction of proposals made better, how often the GT de
 the candidate grid, and the mean Δz. The last two are the numbers you need to check when the
 refinement does not help.
 
-``monojsg infer --depth-report`` uses it (``R/depth_report.json``).
+``monojsg infer --depth-report`` uses it (``R/depth_report.json``); :func:`evaluate_refinement`
+gives it with the KITTI AP refined and unrefined (``monojsg diagnose refine-curve``).
 """
 
 from __future__ import annotations
@@ -21,46 +22,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from monojsg.geometry import KittiObjects
+from monojsg.models.matching import match_proposals
+from monojsg.train.data import move_to
+from monojsg.train.validation import evaluate
+
 #: Matching threshold of the done-when (and of the paper's positives): best 2D IoU with a GT ≥ 0.5.
 DEFAULT_IOU_THRESHOLD = 0.5
-
-
-def box_iou_2d_torch(a: Tensor, b: Tensor) -> Tensor:
-    """IoU ``Tensor[N, M]`` of axis-aligned boxes ``a [N, 4]``, ``b [M, 4]`` (x1, y1, x2, y2), continuous extents."""
-    lo = torch.maximum(a[:, None, :2], b[None, :, :2])
-    hi = torch.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = (hi - lo).clamp(min=0).prod(-1)
-    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(-1)
-    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(-1)
-    return inter / (area_a[:, None] + area_b[None] - inter).clamp(min=1e-9)
-
-
-def match_proposals(
-    box2d: Tensor, batch_idx: Tensor, gt_boxes: Tensor, gt_mask: Tensor, iou_threshold: float = DEFAULT_IOU_THRESHOLD
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Best-IoU GT of each proposal within its own image.
-
-    Args:
-        box2d: ``Tensor[N, 4]`` proposal boxes (input px); batch_idx: ``Tensor[N]``.
-        gt_boxes: ``Tensor[B, K, 4]`` GT boxes (input px); gt_mask: ``Tensor[B, K]`` (bool).
-    Returns:
-        ``gt_index [N]`` (slot 0..K−1 of the best GT, −1 if the image has none), ``iou [N]`` (best IoU),
-        ``matched [N]`` (bool, ``iou ≥ iou_threshold``).
-    """
-    n = box2d.shape[0]
-    gt_index = torch.full((n,), -1, dtype=torch.long, device=box2d.device)
-    best_iou = box2d.new_zeros(n)
-    mask = gt_mask.bool()
-    for b in torch.unique(batch_idx).tolist():
-        sel = (batch_idx == b).nonzero(as_tuple=True)[0]
-        gt = mask[b].nonzero(as_tuple=True)[0]
-        if gt.numel() == 0 or sel.numel() == 0:
-            continue
-        iou = box_iou_2d_torch(box2d[sel], gt_boxes[b, gt].to(box2d.dtype))
-        best, arg = iou.max(dim=1)
-        gt_index[sel] = gt[arg]
-        best_iou[sel] = best
-    return gt_index, best_iou, best_iou >= iou_threshold
 
 
 class DepthReport:
@@ -189,3 +157,40 @@ def format_depth_report(s: dict[str, Any]) -> str:
                 f" mean {c['mean_abs_err_before_m']:.3f} → {c['mean_abs_err_after_m']:.3f} m"
             )
     return "\n".join(line for line in lines if line)
+
+
+@torch.no_grad()
+def evaluate_refinement(
+    model,
+    loader,
+    device: torch.device,
+    classes,
+    gt: dict[str, KittiObjects] | None = None,
+    iou_threshold: float = 0.5,
+    max_frames: int | None = None,
+) -> dict[str, Any]:
+    """A stage-2 model on a labelled loader: the depth report and KITTI AP, refined and unrefined.
+
+    One forward per batch gives both: ``model.predict(..., refine=False)`` is the detector alone on
+    the same outputs. Returns ``{"depth": DepthReport.summary(), "ap_refined": {...}, "ap_unrefined":
+    {...}, "frames": n}`` (AP|R40 scalars in percent, as :func:`monojsg.train.validation.evaluate`;
+    empty without ``gt``).
+    """
+    model.eval()
+    report = DepthReport(model.cfg.refine.num_candidates, model.cfg.classes, iou_threshold)
+    refined: dict[str, KittiObjects] = {}
+    plain: dict[str, KittiObjects] = {}
+    for batch in loader:
+        batch = move_to(batch, device)
+        outputs = model(batch)
+        report.update(outputs, batch)
+        for fid, a, b in zip(batch["frame_id"], model.predict(batch, outputs), model.predict(batch, outputs, refine=False)):
+            refined[str(fid)], plain[str(fid)] = a, b
+        if max_frames is not None and len(refined) >= max_frames:
+            break
+    out: dict[str, Any] = {"frames": len(refined), "depth": report.summary(), "ap_refined": {}, "ap_unrefined": {}}
+    if gt:
+        gt = {k: v for k, v in gt.items() if k in refined}
+        out["ap_refined"], _ = evaluate(gt, refined, classes)
+        out["ap_unrefined"], _ = evaluate(gt, plain, classes)
+    return out

@@ -1,6 +1,8 @@
 """Box overlaps: axis-aligned 2D IoU, exact rotated-rectangle intersection, BEV and 3D IoU.
 
-Everything here is float64 numpy (the evaluators' hot path); torch tensors are not accepted.
+Everything here is float64 numpy (the evaluators' hot path), except :func:`box_iou_2d_torch`, the
+torch twin of :func:`box_iou_2d` for the model's proposal–GT matching (same convention, on the
+tensors' device and dtype; torch is imported only when it is called).
 
 **2D image boxes** ``(x1, y1, x2, y2)``: the KITTI devkit convention — width ``x2 − x1`` and height
 ``y2 − y1`` with **no +1** (the C++ ``boxoverlap`` and the Python port's ``image_box_overlap`` agree
@@ -81,6 +83,28 @@ def box_iou_2d(a: np.ndarray, b: np.ndarray, *, aligned: bool = False) -> np.nda
     union = union - inter
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(inter > 0, inter / np.where(inter > 0, union, 1.0), 0.0)
+
+
+def box_iou_2d_torch(a, b):
+    """:func:`box_iou_2d` (all pairs) on torch tensors: ``Tensor[N, M]`` in the dtype and on the device of ``a``.
+
+    The same convention (no +1, an overlap only when its width and height are both > 0) and the
+    same values up to the dtype's rounding (``tests/test_iou.py`` compares the two).
+
+    Args:
+        a: ``Tensor[N, 4]`` (x1, y1, x2, y2). b: ``Tensor[M, 4]``.
+    """
+    import torch
+
+    b = b.to(a.dtype)
+    lo = torch.maximum(a[:, None, :2], b[None, :, :2])
+    hi = torch.minimum(a[:, None, 2:], b[None, :, 2:])
+    wh = hi - lo
+    inter = torch.where((wh[..., 0] > 0) & (wh[..., 1] > 0), wh[..., 0] * wh[..., 1], torch.zeros_like(wh[..., 0]))
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return torch.where(inter > 0, inter / torch.where(inter > 0, union, torch.ones_like(union)), torch.zeros_like(inter))
 
 
 def box_ioa_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:

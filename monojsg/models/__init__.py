@@ -2,7 +2,7 @@
 
 Interface used by the trainer, inference and the refinement::
 
-    model = build_model(cfg)                 # cfg: ModelConfig
+    model = build_model(cfg)                 # cfg: ModelConfig; test_time_inputs=[...] (diagnostics only)
     outputs = model(batch)                   # dict of tensors (features, heatmap, depth, log_sigma_z, noc, ...)
     total, terms = model.loss(outputs, batch)
     dets = model.predict(batch, outputs)     # list[KittiObjects], original image coordinates
@@ -12,6 +12,8 @@ hands the state dicts over.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 from torch import nn
 
@@ -28,17 +30,22 @@ from .config import (
 from .detector import DETECTOR_PREFIXES, CenterNet3D
 
 
-def build_model(cfg: ModelConfig) -> nn.Module:
+def build_model(cfg: ModelConfig, test_time_inputs: Iterable = ()) -> nn.Module:
     """The stage-1 :class:`CenterNet3D`, or ``monojsg.models.monojsg_model.MonoJSG`` when ``cfg.refine.enabled``.
+
+    ``test_time_inputs`` are the refinement's controlled inputs (:mod:`monojsg.models.test_time`;
+    ``monojsg.diagnostics.test_time.from_config(cfg.refine)``); the stage-1 detector takes none.
 
     Parameters matching ``cfg.freeze_prefixes`` (and the detector's prefixes with
     ``cfg.freeze_detector``) get ``requires_grad = False``; see :func:`frozen_prefixes`.
     """
     if cfg.refine.enabled:
-        from .monojsg_model import MonoJSG  # the refinement engineer's module (lazy: optional until it lands)
+        from .monojsg_model import MonoJSG
 
-        model: nn.Module = MonoJSG(cfg)
+        model: nn.Module = MonoJSG(cfg, test_time_inputs)
     else:
+        if tuple(test_time_inputs):
+            raise ValueError("test-time inputs act on the refinement; model.refine.enabled is false")
         model = CenterNet3D(cfg)
     prefixes = frozen_prefixes(model, cfg)
     for name, p in model.named_parameters():

@@ -8,6 +8,7 @@ say where they come from otherwise.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 from monojsg.geometry import KITTI_CLASS_MEAN_HWL
 
@@ -171,6 +172,14 @@ class RefineConfig:
     #: centre; the method) or ``gt`` — a DIAGNOSTIC that uses labels at test time: the matched GT's
     #: (2D IoU ≥ ``iou_threshold``) (``monojsg.diagnostics.box_source``; ``monojsg diagnose refine-curve``).
     box_source: str = "predicted"
+
+    #: The keys above that ask for a test-time input of the diagnostics (``monojsg.models.test_time``),
+    #: with the value of the method (the default).
+    TEST_TIME_KEYS: ClassVar[tuple[str, ...]] = ("noc_source", "noc_noise", "noc_dropout", "box_source")
+
+    def test_time_settings(self) -> dict[str, Any]:
+        """The test-time-input keys set away from the method's default (``{}`` for the method itself)."""
+        return {k: getattr(self, k) for k in self.TEST_TIME_KEYS if getattr(self, k) != getattr(type(self), k)}
 
 
 @dataclass

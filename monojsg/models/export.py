@@ -63,10 +63,9 @@ class ExportableMonoJSG(nn.Module):
             rc = model.cfg.refine
             if rc.constraint != "none":
                 raise ValueError(f"refine.constraint={rc.constraint!r}: only the learned refinement is exported")
-            if getattr(rc, "noc_source", "predicted") != "predicted":
-                raise ValueError("refine.noc_source=lidar is a diagnostic (it reads lidar NOC); export uses the predicted NOC")
-            if getattr(rc, "box_source", "predicted") != "predicted":
-                raise ValueError("refine.box_source=gt is a diagnostic (it reads labels); export uses the predicted box")
+            if rc.test_time_settings() or getattr(model, "test_time_inputs", ()):
+                raise ValueError(f"model.refine {rc.test_time_settings()} are diagnostics (test-time inputs that read lidar "
+                                 "or labels); export takes the method's own NOC and boxes")
 
     @property
     def num_detections(self) -> int:

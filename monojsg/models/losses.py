@@ -173,3 +173,38 @@ def noc_losses(
     else:
         per = err
     return loss_lidar, per.mean()
+
+
+def lidar_noc_on_grid(batch: dict, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """The batch's lidar NOC targets on a ``size = (h, w)`` grid: ``(noc [B, 3, h, w], cells [B, 1, h, w] bool)``.
+
+    Only cells of valid objects (``noc_obj`` in ``mask``) count. A different grid is reached by a
+    mask-normalised bilinear resampling (the value is the weighted mean of the lidar cells only).
+
+    Raises:
+        KeyError naming the missing keys when the batch carries no lidar NOC targets.
+    """
+    missing = [k for k in ("noc_map", "noc_mask", "noc_obj", "mask") if k not in batch]
+    if missing:
+        raise KeyError(f"lidar NOC targets and labels are needed (model.refine.noc_source=lidar, the NOC L1): {missing} missing")
+    target = batch["noc_map"].float()
+    cells = ((batch["noc_mask"][:, :1] > 0) & valid_object_map(batch["noc_obj"], batch["mask"])[:, None]).float()
+    if tuple(target.shape[-2:]) != tuple(size):
+        num = F.interpolate(target * cells, size=size, mode="bilinear", align_corners=False)
+        den = F.interpolate(cells, size=size, mode="bilinear", align_corners=False)
+        ok = den > 0.25  # at least a quarter of the bilinear weight on lidar cells
+        return torch.where(ok, num / den.clamp(min=1e-6), torch.zeros_like(num)), ok
+    return target, cells > 0
+
+
+def noc_l1(noc: Tensor, batch: dict) -> tuple[Tensor, Tensor]:
+    """``(sum, count)`` of the per-cell mean |noc − lidar target| over the lidar cells of valid objects,
+    on the grid of ``noc`` (zeros when the batch has no lidar targets)."""
+    try:
+        target, cells = lidar_noc_on_grid(batch, tuple(noc.shape[-2:]))
+    except KeyError:
+        z = noc.new_zeros(())
+        return z, z
+    cells = cells[:, 0].to(noc.device)
+    err = (noc.float() - target.to(noc.device)).abs().mean(1)
+    return (err * cells).sum(), cells.sum().to(err.dtype)

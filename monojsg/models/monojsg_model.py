@@ -11,24 +11,28 @@ stage-1 checkpoint loads as is and ``freeze_detector`` freezes exactly the detec
 - ``predict(batch, outputs)``: KITTI objects in the original image, with the refined depth for the
   top-K proposals (the rest keep the detector's depth); ``predict(..., refine=False)`` is the
   detector alone on the same forward pass.
+
+``MonoJSG(cfg, test_time_inputs=[...])`` plugs controlled inputs of the diagnostics into the
+refinement (:mod:`monojsg.models.test_time`); the method has none.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 from torch import Tensor
 
-from monojsg.diagnostics.box_source import BOX_SOURCES, with_gt_box
-from monojsg.diagnostics.noc_source import NOC_SOURCES, lidar_noc_on_grid, noc_l1, refinement_noc
-from monojsg.diagnostics.refine_eval import box_iou_2d_torch
 from monojsg.geometry import KittiObjects, alpha_to_ry, bottom_centre, unproject
 
 from .config import ModelConfig
 from .cost_volume import Proposals, depth_step
 from .decode import proposals_to_kitti
 from .detector import CenterNet3D
-from .losses import gather_at, laplacian_depth_loss
+from .losses import gather_at, laplacian_depth_loss, noc_l1
+from .matching import match_proposals
 from .refine import DepthRefiner
+from .test_time import InputHook, RefineInputs, check_test_time_inputs
 
 #: Keys of ``forward``'s output that carry the refinement (all ``Tensor[N, ...]`` over the proposals).
 REFINE_KEYS = (
@@ -89,15 +93,17 @@ def with_depth(dec: dict[str, Tensor], depth: Tensor, P2: Tensor) -> dict[str, T
 class MonoJSG(CenterNet3D):
     """The full MonoJSG model (``build_model(cfg)`` with ``cfg.refine.enabled``)."""
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: ModelConfig, test_time_inputs: Iterable[InputHook] = ()) -> None:
         super().__init__(cfg)
-        rc = cfg.refine
-        if rc.noc_source not in NOC_SOURCES:
-            raise ValueError(f"model.refine.noc_source must be one of {NOC_SOURCES}, got {rc.noc_source!r}")
-        if rc.noc_noise < 0 or not 0 <= rc.noc_dropout <= 1:
-            raise ValueError(f"model.refine.noc_noise must be >= 0 and noc_dropout in [0, 1] (got {rc.noc_noise}, {rc.noc_dropout})")
-        if rc.box_source not in BOX_SOURCES:
-            raise ValueError(f"model.refine.box_source must be one of {BOX_SOURCES}, got {rc.box_source!r}")
+        #: the controlled inputs applied before the cost volume, in order (:mod:`monojsg.models.test_time`)
+        self.test_time_inputs = check_test_time_inputs(test_time_inputs)
+        requested = cfg.refine.test_time_settings()
+        if requested and not self.test_time_inputs:
+            raise ValueError(
+                f"model.refine {requested} asks for test-time inputs of the diagnostics, and none is plugged in: "
+                "build the model with test_time_inputs=monojsg.diagnostics.test_time.from_config(cfg.refine) "
+                "(the monojsg commands do)"
+            )
         self.refiner = DepthRefiner(cfg.refine, self.feature_channels, feature_stride=cfg.down_ratio, noc_stride=cfg.down_ratio)
 
     # ------------------------------------------------------------------ proposals
@@ -141,28 +147,14 @@ class MonoJSG(CenterNet3D):
         )
 
     def _match(self, props: Proposals, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
-        """Each proposal's best-IoU GT in its image: ``(gt slot [N], depth target [N], valid [N])``.
+        """Each proposal's best-IoU GT in its image: ``(gt slot [N] (−1: none), depth target [N], valid [N])``.
 
-        ``valid`` is best 2D IoU ≥ ``refine.iou_threshold``; the slot indexes the image's GT arrays.
+        ``valid`` is best 2D IoU ≥ ``refine.iou_threshold`` (:func:`~monojsg.models.matching.match_proposals`).
         """
-        n = len(props)
-        slot = torch.zeros(n, dtype=torch.long, device=props.depth.device)
-        target = props.depth.new_zeros(n)
-        valid = torch.zeros(n, dtype=torch.bool, device=props.depth.device)
-        if "boxes2d" not in batch or n == 0:
-            return slot, target, valid
-        mask = batch["mask"].bool()
-        for b in torch.unique(props.batch_idx).tolist():
-            sel = (props.batch_idx == b).nonzero(as_tuple=True)[0]
-            gt = mask[b].nonzero(as_tuple=True)[0]
-            if gt.numel() == 0:
-                continue
-            iou = box_iou_2d_torch(props.box2d[sel].detach(), batch["boxes2d"][b, gt].to(props.box2d.dtype))
-            best, arg = iou.max(dim=1)
-            slot[sel] = gt[arg]
-            target[sel] = batch["depth"][b, gt[arg]].to(target.dtype)
-            valid[sel] = best >= self.cfg.refine.iou_threshold
-        return slot, target, valid
+        gi, _, valid = match_proposals(props.box2d.detach(), props.batch_idx, batch["boxes2d"], batch["mask"],
+                                       self.cfg.refine.iou_threshold)  # fmt: skip
+        target = batch["depth"][props.batch_idx, gi.clamp(min=0)].to(props.depth.dtype)
+        return gi, torch.where(gi >= 0, target, torch.zeros_like(target)), valid
 
     # ------------------------------------------------------------------ forward / loss
     def forward(self, batch: dict) -> dict[str, Tensor]:
@@ -171,18 +163,11 @@ class MonoJSG(CenterNet3D):
         n_det = len(props)
         if self.training and self.cfg.refine.gt_jitter and "mask" in batch:
             props = Proposals.cat([props, self._gt_proposals(out, batch)])
-        noc_weight = None
-        rc = self.cfg.refine
         matched = self._match(props, batch) if "mask" in batch and "boxes2d" in batch else None
-        if rc.box_source == "gt":  # the diagnostic: the matched GT's dims, yaw and projected centre
-            if matched is None:
-                raise KeyError("model.refine.box_source=gt needs shards with labels (mask, boxes2d missing)")
-            props = with_gt_box(props, batch, matched[0], matched[2])
-        noc = out["noc"]
-        if rc.noc_source != "predicted" or rc.noc_noise > 0 or rc.noc_dropout > 0:  # the diagnostic settings
-            noc = refinement_noc(noc.detach(), batch, rc.noc_source, rc.noc_noise, rc.noc_dropout)
-        if rc.noc_source == "lidar":  # the lidar cells are the cost volume's NOC confidence
-            noc_weight = lidar_noc_on_grid(batch, tuple(noc.shape[-2:]))[1].to(noc.device, noc.dtype)
+        inputs = RefineInputs(props, out["noc"], None, *((matched[0], matched[2]) if matched is not None else (None, None)))
+        for hook in self.test_time_inputs:  # the diagnostics' controlled inputs (none for the method)
+            inputs = hook(inputs, batch)
+        props, noc, noc_weight = inputs.proposals, inputs.noc, inputs.noc_weight
         if "noc_map" in batch and "mask" in batch:  # NOC quality at the lidar cells (logged; the curve's x axis)
             out["refine_noc_l1"] = torch.stack(noc_l1(noc.detach(), batch))
             out["head_noc_l1"] = torch.stack(noc_l1(out["noc"].detach(), batch))

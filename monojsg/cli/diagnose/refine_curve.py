@@ -140,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from monojsg.cli.train import resolve_config_path
+    from monojsg.diagnostics.refine_eval import evaluate_refinement
+    from monojsg.diagnostics.test_time import from_config
     from monojsg.models import build_model
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_checkpoint, load_model_weights
@@ -147,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.train.data import build_loader
     from monojsg.train.distributed import DistInfo
     from monojsg.train.trainer import Trainer
-    from monojsg.train.validation import evaluate_refinement, ground_truth_from_shards
+    from monojsg.train.validation import ground_truth_from_shards
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -200,10 +202,10 @@ def run(args: argparse.Namespace) -> int:
             if not done:
                 print(f"[{pt['name']}] training stage 2 for {args.iters} iterations "
                       f"({'resuming' if last.is_file() else 'from ' + str(init)})", flush=True)  # fmt: skip
-                Trainer(cfg, pdir).fit(resume=last if last.is_file() else None)
+                Trainer(cfg, pdir, test_time_inputs=from_config(cfg.model.refine)).fit(resume=last if last.is_file() else None)
             ck = load_checkpoint(last)
             cfg.model.init_from = None
-            model = build_model(cfg.model)
+            model = build_model(cfg.model, from_config(cfg.model.refine))
             load_model_weights(model, ck["model"], str(last))
             cfg.data.val_shards = val_shards
             loader = build_loader(cfg, "val", DistInfo())
@@ -212,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
             torch.manual_seed(args.seed)  # the evaluation's NOC noise draws
             res = evaluate_refinement(model, loader, torch.device("cpu"), cfg.model.classes, gt,
                                       max_frames=args.max_val_frames)  # fmt: skip
-        except (ConfigError, CheckpointError, ShardError, FileNotFoundError, KeyError) as exc:
+        except (ConfigError, CheckpointError, ShardError, FileNotFoundError, KeyError, ValueError) as exc:
             print(f"error: [{pt['name']}] {exc}", file=sys.stderr)
             return 2
         res.update(point=pt, iterations=int(ck["iteration"]), init_from=str(init), seconds=time.perf_counter() - t0)
