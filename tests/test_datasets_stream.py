@@ -19,6 +19,7 @@ from monojsg.datasets import (
     collate,
 )
 from monojsg.datasets.targets import normalize_batch
+from monojsg.preprocessing.kitti import preprocess_kitti
 
 from monojsg.geometry import flip_image, noc_to_camera, project
 from monojsg.schema import SCHEMA_VERSION_KEY, Manifest, ShardEntry, ShardError, write_shard
@@ -188,9 +189,8 @@ def test_unknown_schema_version_and_missing_shard(tmp_path):
 
 @pytest.fixture(scope="module")
 def kitti_shards(kitti_sample_root, tmp_path_factory):
-    kitti = pytest.importorskip("monojsg.preprocessing.kitti")
     out = tmp_path_factory.mktemp("kitti_shards")
-    kitti.preprocess_kitti(kitti_sample_root, out, progress=False, store_lidar=False, frames_per_shard=4)
+    preprocess_kitti(kitti_sample_root, out, progress=False, store_lidar=False, frames_per_shard=4)
     return out
 
 

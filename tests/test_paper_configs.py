@@ -10,6 +10,7 @@ from monojsg.train.distributed import DistInfo
 
 from monojsg.cli.train import resolve_config_path
 from monojsg.models import build_model
+from monojsg.testing.shards import write_synthetic_shards
 
 torch.set_num_threads(1)
 
@@ -24,11 +25,10 @@ PAPER = {
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    testing = pytest.importorskip("monojsg.testing.shards")
     root = tmp_path_factory.mktemp("paper_shards")
     # KITTI-sized (1242×375) and Waymo-FRONT-sized (1920×1280) frames
-    testing.write_synthetic_shards(root / "kitti", 2, frames_per_shard=2, row_group_frames=2, seed=1, width=1242, height=375)
-    testing.write_synthetic_shards(root / "waymo", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=1920,
+    write_synthetic_shards(root / "kitti", 2, frames_per_shard=2, row_group_frames=2, seed=1, width=1242, height=375)
+    write_synthetic_shards(root / "waymo", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=1920,
                                    height=1280, dataset="waymo")  # fmt: skip
     return root
 

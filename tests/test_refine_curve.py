@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from monojsg.cli import main
+from monojsg.testing.shards import write_synthetic_shards
 
 torch.set_num_threads(1)
 
@@ -20,10 +21,9 @@ TINY = ["model.heads.head_conv=8", "model.backbone.channels=[8,8,16,16,32,32]", 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    testing = pytest.importorskip("monojsg.testing.shards")
     root = tmp_path_factory.mktemp("curve")
-    testing.write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
-    testing.write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
+    write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
+    write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
     return root
 
 

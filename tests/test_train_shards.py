@@ -8,16 +8,16 @@ import pytest
 import torch
 
 from monojsg.cli import main
+from monojsg.testing.shards import write_synthetic_shards
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
 def tiny_shards(tmp_path_factory):
-    testing = pytest.importorskip("monojsg.testing.shards")
     root = tmp_path_factory.mktemp("shards")
-    testing.write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
-    testing.write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
+    write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
+    write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
     return root
 
 

@@ -82,11 +82,7 @@ def run_validation(trainer, loader) -> dict[str, Any]:
         trainer.val_gt = gt
     if gt:
         gt = {k: v for k, v in gt.items() if k in dets}
-        try:
-            scalars, report = evaluate(gt, dets, trainer.cfg.model.classes)
-        except ImportError:
-            (out_dir.parent / "NOTE.txt").write_text("monojsg.evaluation.kitti is not installed; results only\n")
-            return metrics
+        scalars, report = evaluate(gt, dets, trainer.cfg.model.classes)
         metrics.update(scalars)
         (out_dir.parent / "report.txt").write_text(report)
         (out_dir.parent / "metrics.json").write_text(json.dumps(metrics, indent=2))
