@@ -23,22 +23,11 @@ from monojsg.geometry import DataFormatError
 from monojsg.schema import Manifest
 from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 from monojsg.testing.jobs import signal_when_committed
+from monojsg.testing.kitti_tree import repeated_kitti_tree
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]
 PARTS = {"image_2": ".png", "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
-
-
-def make_tree(dst: Path, src: Path, n: int, copy: bool = False) -> list[str]:
-    """A KITTI tree of ``n`` frames whose files link to (or copy) the real samples, cyclically."""
-    ids = [f"{i:06d}" for i in range(n)]
-    for sub, ext in PARTS.items():
-        d = dst / "training" / sub
-        d.mkdir(parents=True, exist_ok=True)
-        for i, fid in enumerate(ids):
-            s = src / "training" / sub / f"{SAMPLE_IDS[i % 8]}{ext}"
-            (shutil.copyfile(s, d / f"{fid}{ext}") if copy else (d / f"{fid}{ext}").symlink_to(s))
-    return ids
 
 
 def shas(out: Path) -> list[tuple[str, list[str], str]]:
@@ -116,7 +105,7 @@ def test_sigkilled_worker_retries_exhausted_fails_fast_naming_the_shard(kitti_sa
 
 def test_stdin_script_with_one_worker_converts_in_process(kitti_sample_root, tmp_path):
     root = tmp_path / "k"
-    make_tree(root, kitti_sample_root, 30)
+    repeated_kitti_tree(kitti_sample_root, root, 30)
     script = textwrap.dedent(f"""
         import json
         from monojsg.preprocessing.kitti import preprocess_kitti
@@ -131,7 +120,7 @@ def test_stdin_script_with_one_worker_converts_in_process(kitti_sample_root, tmp
 
 def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_path):
     root = tmp_path / "k"
-    make_tree(root, kitti_sample_root, 48)
+    repeated_kitti_tree(kitti_sample_root, root, 48)
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", str(out),
            "--frames-per-shard", "2", "--workers", "2", "--no-progress"]
@@ -202,7 +191,7 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
 
 def test_fingerprint_margin_and_one_touched_input(kitti_sample_root, tmp_path):
     root, out = tmp_path / "k", tmp_path / "o"
-    make_tree(root, kitti_sample_root, 8, copy=True)
+    repeated_kitti_tree(kitti_sample_root, root, 8, copy=True)
     logs: list[str] = []
     first = preprocess_kitti(root, out, frames_per_shard=2, progress=False)
     before = shas(out)
@@ -251,7 +240,7 @@ def test_fingerprint_edited_preprocessing_source_rebuilds_all(kitti_sample_root,
 
 def test_mostly_missing_split_up_front_and_no_empty_shards(kitti_sample_root, tmp_path):
     root = tmp_path / "k"
-    make_tree(root, kitti_sample_root, 5)
+    repeated_kitti_tree(kitti_sample_root, root, 5)
     (root / "ImageSets").mkdir()
     (root / "ImageSets" / "mini.txt").write_text("".join(f"{i:06d}\n" for i in range(12)))
     with pytest.raises(DataFormatError, match=r"mini\.txt: 7 of 12 ids have no image_2 file .*first: 000005, 000006"):

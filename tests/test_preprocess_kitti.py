@@ -17,20 +17,10 @@ from monojsg.cli import main as cli_main
 from monojsg.geometry import DataFormatError, noc_to_camera, project
 from monojsg.schema import Manifest, ShardReader, rle_to_mask
 from monojsg.testing.jobs import signal_when_committed
+from monojsg.testing.kitti_tree import repeated_kitti_tree
 
 SAMPLE_IDS = [f"{i:06d}" for i in range(8)]
 SUBDIRS = {"image_2": ".png", "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
-
-
-def make_tree(dst: Path, src: Path, n: int, folder: str = "training", parts=SUBDIRS) -> list[str]:
-    """A KITTI tree of ``n`` frames whose files link to the real samples, cyclically."""
-    ids = [f"{i:06d}" for i in range(n)]
-    for sub, ext in parts.items():
-        d = dst / folder / sub
-        d.mkdir(parents=True, exist_ok=True)
-        for i, fid in enumerate(ids):
-            (d / f"{fid}{ext}").symlink_to(src / "training" / sub / f"{SAMPLE_IDS[i % 8]}{ext}")
-    return ids
 
 
 def _replace(path: Path, data: bytes | str) -> None:
@@ -115,7 +105,7 @@ def test_done_when_real_frames(kitti_sample_root, sample_out):
 
 def test_cli_summary_and_object_nesting(kitti_sample_root, tmp_path, capsys, sample_out):
     root = tmp_path / "kitti"
-    make_tree(root / "object", kitti_sample_root, 8)
+    repeated_kitti_tree(kitti_sample_root, root / "object", 8)
     (root / "object" / "ImageSets").mkdir()
     (root / "object" / "ImageSets" / "val.txt").write_text("000001\n\n000003\n")
     rc = cli_main(["preprocess", "kitti", "--root-path", str(root), "--out-dir", str(tmp_path / "o"), "--split", "val",
@@ -132,7 +122,7 @@ def test_cli_summary_and_object_nesting(kitti_sample_root, tmp_path, capsys, sam
 
 
 def test_test_split_is_lidar_free(kitti_sample_root, tmp_path):
-    make_tree(tmp_path, kitti_sample_root, 3, folder="testing", parts={"image_2": ".png", "calib": ".txt"})
+    repeated_kitti_tree(kitti_sample_root, tmp_path, 3, folder="testing", parts=("image_2", "calib"))
     s = preprocess_kitti(tmp_path, tmp_path / "out", split="test", progress=False)
     assert s["frames"] == 3 and s["objects"] == {}
     r = ShardReader(tmp_path / "out")[1]
@@ -163,7 +153,7 @@ SKIP_MSG = {"000006": r"image_2/000006\.png: image file not found"}
 @pytest.fixture
 def bad_tree(kitti_sample_root, tmp_path):
     root = tmp_path / "bad"
-    make_tree(root, kitti_sample_root, 8)
+    repeated_kitti_tree(kitti_sample_root, root, 8)
     for _fid, rel, content, _ in BAD_CASES.values():
         p = root / "training" / rel
         if content is None:  # a PNG cut in the middle of its data
@@ -223,7 +213,7 @@ def test_deterministic_across_workers(kitti_sample_root, tmp_path, sample_out):
 
 def test_resume_after_sigkill(kitti_sample_root, tmp_path):
     root = tmp_path / "k"
-    make_tree(root, kitti_sample_root, 40)
+    repeated_kitti_tree(kitti_sample_root, root, 40)
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir",
            str(tmp_path / "killed"), "--frames-per-shard", "2", "--no-progress"]
     killed_at, rc, err = signal_when_committed(cmd, tmp_path / "killed", 3)

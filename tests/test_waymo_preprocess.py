@@ -13,12 +13,10 @@ import pyarrow.parquet as pq
 import pytest
 from monojsg.preprocessing.waymo import (
     SegmentReader,
-    SyntheticConfig,
     WaymoJobError,
     WaymoSegmentError,
     convert_frame,
     preprocess_waymo,
-    write_synthetic_segment,
 )
 from monojsg.preprocessing.waymo.range_image import (
     TOP,
@@ -40,6 +38,7 @@ from monojsg.geometry.waymo import (
     waymo_boxes_to_kitti,
 )
 from monojsg.schema import Manifest, ShardReader
+from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
 SEG_A = "1000000000000000001_0000_000_0020_000"
 SEG_B = "1000000000000000002_0000_000_0020_000"

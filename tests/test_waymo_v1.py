@@ -13,11 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 from monojsg.preprocessing.waymo import (
     SegmentReader,
-    SyntheticConfig,
     WaymoJobError,
     decode_frame,
     preprocess_waymo,
-    write_synthetic_segment,
 )
 from monojsg.preprocessing.waymo.protobuf import (
     WireFormatError,
@@ -42,6 +40,7 @@ from monojsg.preprocessing.waymo.tfrecord import (
 )
 
 from monojsg.schema import Manifest, ShardReader
+from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
 REAL = "v1/pvps_data_one_frame.tfrecord"
 REAL_SEGMENT = "1024360143612057520_3580_000_3600_000"

@@ -30,26 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from monojsg import storage
-from monojsg.preprocessing.kitti.pipeline import IMAGE_EXTENSIONS, resolve_root
-
-_PARTS = {"image_2": None, "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
-
-
-def build_repeated_tree(src_root: str | Path, dst: str | Path, frames: int) -> list[str]:
-    """A KITTI tree of ``frames`` frames under ``dst/training`` linking cyclically to ``src_root``'s frames."""
-    src = Path(resolve_root(src_root)) / "training"
-    images = sorted(p for p in (src / "image_2").iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
-    if not images:
-        raise FileNotFoundError(f"{src / 'image_2'}: no images to repeat")
-    ids = [f"{i:06d}" for i in range(frames)]
-    for sub, ext in _PARTS.items():
-        d = Path(dst) / "training" / sub
-        d.mkdir(parents=True, exist_ok=True)
-        for i, fid in enumerate(ids):
-            img = images[i % len(images)]
-            source = img if ext is None else src / sub / f"{img.stem}{ext}"
-            (d / f"{fid}{img.suffix if ext is None else ext}").symlink_to(source.resolve())
-    return ids
+from monojsg.testing.kitti_tree import repeated_kitti_tree
 
 
 def run_job_measured(root: Path, out: str, workers: int, frames_per_shard: int, extra: list[str] | None = None,
@@ -150,7 +131,7 @@ def bench_preprocess(
         sizes = [frames] if not rss_check_frames else [rss_check_frames, frames]
         for n in sizes:
             root = tmp / f"src{n}"
-            build_repeated_tree(root_path, root, n)
+            repeated_kitti_tree(root_path, root, n)
             runs = []
             for w in workers if n == frames else workers[:1]:
                 for backend in backends:
