@@ -203,14 +203,23 @@ def points_in_waymo_boxes(points: np.ndarray, center: np.ndarray, size_lwh: np.n
     center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
     size = np.asarray(size_lwh, dtype=np.float64).reshape(-1, 3)
     heading = np.asarray(heading, dtype=np.float64).reshape(-1)
-    d = p[None, :, :] - center[:, None, :]
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    qx = c * d[..., 0] + s * d[..., 1]
-    qy = -s * d[..., 0] + c * d[..., 1]
+    q = to_waymo_box_frame(p[None, :, :], center[:, None, :], heading[:, None])
     half = size / 2
     return (
-        (np.abs(qx) <= half[:, None, 0]) & (np.abs(qy) <= half[:, None, 1]) & (np.abs(d[..., 2]) <= half[:, None, 2])
+        (np.abs(q[..., 0]) <= half[:, None, 0]) & (np.abs(q[..., 1]) <= half[:, None, 1]) & (np.abs(q[..., 2]) <= half[:, None, 2])
     )
+
+
+def to_waymo_box_frame(points: np.ndarray, center: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Vehicle-frame points ``[..., 3]`` in the frame of upright Waymo boxes: ``q = R_z(−heading)·(p − c)``.
+
+    ``center [..., 3]`` and ``heading [...]`` broadcast against the points' leading axes (a direction
+    is mapped with ``center = 0``).
+    """
+    d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    heading = np.asarray(heading, dtype=np.float64)
+    c, s = np.cos(heading), np.sin(heading)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
 
 
 def waymo_box_corners_camera(
@@ -240,10 +249,3 @@ def detection_level(
     n = np.asarray(num_lidar_points).reshape(-1)
     by_points = np.where(n <= max_points, LEVEL_2, LEVEL_1)
     return np.where((h == LEVEL_1) | (h == LEVEL_2), h, by_points).astype(np.int8)
-
-
-def camera_yaw_in_vehicle(camera_extrinsic: np.ndarray) -> float:
-    """Yaw ψ of a camera's optical axis in the vehicle frame (for a level camera
-    ``rotation_y = −(heading − ψ) − π/2``)."""
-    E = np.asarray(camera_extrinsic, dtype=np.float64).reshape(4, 4)
-    return math.atan2(E[1, 0], E[0, 0])

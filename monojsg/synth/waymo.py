@@ -27,10 +27,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from monojsg.geometry import gravity_centre, transform_points
+from monojsg.geometry import gravity_centre, project, transform_points, wrap_angle
 from monojsg.geometry.waymo import (
+    matrix_to_pose_rpy,
     pose_rpy_to_matrix,
     rigid_inverse,
+    to_waymo_box_frame,
     vehicle_to_camera,
     waymo_box_corners_camera,
     waymo_boxes_to_kitti,
@@ -41,8 +43,7 @@ from monojsg.preprocessing.waymo.range_image import (
     LASER_NAMES,
     TOP,
     LaserCalibration,
-    column_azimuths,
-    row_inclinations,
+    pixel_rays,
 )
 from monojsg.preprocessing.waymo.v2 import CAM, LASER, OBJ, SEG, TS, col
 
@@ -98,16 +99,10 @@ class SyntheticSegment:
     nlz_pixels: dict[tuple[int, int], np.ndarray]
 
 
-def _rz(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _transform(R: np.ndarray, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
+def _pose(t, yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """The rigid transform ``[4, 4]`` of translation ``t`` and rotation ``R_z(yaw)·R_y(pitch)·R_x(roll)``
+    (:func:`monojsg.geometry.waymo.pose_rpy_to_matrix`; ``+ 0.0`` writes the zero entries as +0.0)."""
+    return pose_rpy_to_matrix(np.array([roll, pitch, yaw, *t], dtype=np.float64)) + 0.0
 
 
 def camera_setup(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -117,25 +112,20 @@ def camera_setup(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     intrinsic = np.array([2055.0 * s, 2055.0 * s, 0.5 * width - 7.3 * s, 0.5 * height + 6.1 * s,
                           0.0405, -0.330, 0.00104, -0.00157, 0.0])
     pitch, yaw = 0.009, -0.003  # rad
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    R_pitch = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    E = _transform(_rz(yaw) @ R_pitch, (1.54, -0.02, 2.12))
-    return intrinsic, E
+    return intrinsic, _pose((1.54, -0.02, 2.12), yaw, pitch)
 
 
 def laser_setup(cfg: SyntheticConfig) -> dict[int, tuple[LaserCalibration, float]]:
     out = {}
     for name, (h, _w, rmax) in cfg.lidars.items():
         x, y, z, yaw = LIDAR_MOUNTS[name]
-        roll = 0.004 if name == "TOP" else 0.0
-        cr, sr = math.cos(roll), math.sin(roll)
-        R = _rz(yaw) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        E = _pose((x, y, z), yaw, roll=0.004 if name == "TOP" else 0.0)
         if name == "TOP":  # non-uniform beams, ascending (denser near the horizon)
             u = np.linspace(0.0, 1.0, h)
             incl = np.deg2rad(-17.6 + 20.0 * (1 - (1 - u) ** 1.6))
-            calib = LaserCalibration(LASER_NAMES[name], _transform(R, (x, y, z)), incl, float(incl[0]), float(incl[-1]))
+            calib = LaserCalibration(LASER_NAMES[name], E, incl, float(incl[0]), float(incl[-1]))
         else:
-            calib = LaserCalibration(LASER_NAMES[name], _transform(R, (x, y, z)), None, -math.pi / 2, math.pi / 6)
+            calib = LaserCalibration(LASER_NAMES[name], E, None, -math.pi / 2, math.pi / 6)
         out[LASER_NAMES[name]] = (calib, rmax)
     return out
 
@@ -166,7 +156,7 @@ def scene_objects(rng: np.random.Generator, tiles: int = 1) -> list[dict]:
 def _world_boxes(objs: list[dict], t: float, F0: np.ndarray):
     """World boxes at time ``t`` of objects laid out in the first vehicle frame ``F0`` (vehicle → world)."""
     centres, sizes, headings, types = [], [], [], []
-    yaw0 = math.atan2(F0[1, 0], F0[0, 0])
+    yaw0 = matrix_to_pose_rpy(F0)[2]
     for o in objs:
         l, w, h = o["size"]
         cx, cy = o["c"][0] + o["v"][0] * t, o["c"][1] + o["v"][1] * t
@@ -199,11 +189,8 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, centres: np.ndarray, sizes:
         cand = np.flatnonzero((perp2 <= rad * rad) & (along > -rad))
         if cand.size == 0:
             continue
-        c, s = math.cos(headings[k]), math.sin(headings[k])
-        d0 = o[cand] - centres[k]
-        dd = dirs[cand]
-        qo = np.stack([c * d0[:, 0] + s * d0[:, 1], -s * d0[:, 0] + c * d0[:, 1], d0[:, 2]], -1)
-        qd = np.stack([c * dd[:, 0] + s * dd[:, 1], -s * dd[:, 0] + c * dd[:, 1], dd[:, 2]], -1)
+        qo = to_waymo_box_frame(o[cand], centres[k], headings[k])
+        qd = to_waymo_box_frame(dirs[cand], 0.0, headings[k])
         qd = np.where(np.abs(qd) < 1e-15, 1e-15, qd)
         half = sizes[k] / 2
         t1 = (-half - qo) / qd
@@ -299,7 +286,7 @@ def write_synthetic_segment(
     small_intr = intrinsic.copy()
     small_intr[:4] *= 0.25
     cams = [(CAMERA_NAMES["FRONT"], intrinsic, E_cam, W, H),
-            (CAMERA_NAMES["FRONT_LEFT"], small_intr, _transform(_rz(0.78), (1.49, 0.09, 2.12)), W // 4, H // 4)]
+            (CAMERA_NAMES["FRONT_LEFT"], small_intr, _pose((1.49, 0.09, 2.12), 0.78), W // 4, H // 4)]
     cc = "camera_calibration"
     w.write(cc, {CAM: _enum_array([x[0] for x in cams], CAMERA_NAMES, q),
                  **{c(cc, f"intrinsic.{n}"): pa.array([x[1][i] for x in cams], pa.float64()) for i, n in enumerate(names)},
@@ -321,10 +308,8 @@ def write_synthetic_segment(
     rays = {}
     for name, (calib, _rmax) in lasers.items():
         h, wd = next((v[0], v[1]) for k, v in cfg.lidars.items() if LASER_NAMES[k] == name)
-        e = row_inclinations(calib, h)
-        a = column_azimuths(calib, wd)
-        ee, aa = np.meshgrid(e, a, indexing="ij")
-        rays[name] = (h, wd, np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3))
+        # the reader's own pixel rays (row-major over the h × wd image)
+        rays[name] = (h, wd, pixel_rays(calib, np.repeat(np.arange(h), wd), np.tile(np.arange(wd), h), h, wd))
 
     truth: dict = {}
     nlz_pixels: dict = {}
@@ -333,7 +318,7 @@ def write_synthetic_segment(
         t = fi * FRAME_PERIOD_S
         ts = int(ts)
         yaw_f = 0.3 + 0.02 * t
-        F = _transform(_rz(yaw_f), world_origin + EGO_SPEED * t * np.array([math.cos(0.3), math.sin(0.3), 0.0]))
+        F = _pose(world_origin + EGO_SPEED * t * np.array([math.cos(0.3), math.sin(0.3), 0.0]), yaw_f)
         F = F.astype(pose_dtype).astype(np.float64)
         Finv = rigid_inverse(F)
         if fi == 0:
@@ -341,7 +326,7 @@ def write_synthetic_segment(
         cw, sizes, hw, types = _world_boxes(objs, t, F0)
         # boxes in the frame's vehicle frame (upright: F is a yaw + translation)
         cv_ = transform_points(Finv, cw)
-        hv = np.mod(hw - math.atan2(F[1, 0], F[0, 0]) + math.pi, 2 * math.pi) - math.pi
+        hv = wrap_angle(hw - matrix_to_pose_rpy(F)[2])
         boxes_out[ts] = (ids, types, cv_, sizes, hv)
         counts = np.zeros(len(objs), np.int64)
         top_counts = np.zeros(len(objs), np.int64)
@@ -401,7 +386,7 @@ def write_synthetic_segment(
                 ri_list.append(ri.reshape(h, wd, 4))
                 cp = np.zeros((r.size, 6), np.float32)
                 pc_ = transform_points(T_cam, pts)
-                uv = pc_[:, :2] / np.maximum(pc_[:, 2:3], 1e-9) * np.array([P2[0, 0], P2[1, 1]]) + P2[:2, 2]
+                uv, _ = project(pc_, P2)
                 col_ = np.floor(uv[:, 0] + 0.5)
                 row_ = np.floor(uv[:, 1] + 0.5)
                 inimg = (pc_[:, 2] > 0.05) & (col_ >= 0) & (col_ < W) & (row_ >= 0) & (row_ < H)
