@@ -68,14 +68,10 @@ def test_refine_curve_smoke_and_resume(shards, tmp_path, capsys):
 
 
 def test_refine_curve_points_per_box_source():
-    import argparse
+    from monojsg.diagnostics.refine_curve import curve_points
 
-    from monojsg.cli.diagnose.refine_curve import _points
-
-    args = argparse.Namespace(noise=[0.0, 0.1], dropout=0.0, no_predicted=False, box_source=["predicted", "gt"])
-    pts = _points(args)
+    pts = curve_points([0.0, 0.1], 0.0, True, ["predicted", "gt"])
     assert [p["name"] for p in pts] == ["lidar_noise0_drop0", "lidar_noise0.1_drop0", "predicted",
                                         "lidar_noise0_drop0_gtbox", "lidar_noise0.1_drop0_gtbox", "predicted_gtbox"]
     assert [p["box"] for p in pts] == ["predicted"] * 3 + ["gt"] * 3
-    args.box_source, args.no_predicted = ["gt"], True
-    assert [p["name"] for p in _points(args)] == ["lidar_noise0_drop0_gtbox", "lidar_noise0.1_drop0_gtbox"]
+    assert [p["name"] for p in curve_points([0.0, 0.1], 0.0, False, ["gt"])] == ["lidar_noise0_drop0_gtbox", "lidar_noise0.1_drop0_gtbox"]

@@ -1,70 +1,34 @@
-"""``monojsg diagnose refine-curve CONFIG --init-from S1 --noise ...``: refinement gain against NOC quality."""
+"""The NOC-quality curve: how good must the NOC be for the refinement to pay (``monojsg diagnose refine-curve``).
+
+A **diagnostic**: its points feed the cost volume lidar NOC (plus noise), and with the GT-box
+points the labels, at test time (``docs/refinement.md``, "Findings"). Each point trains stage 2 on
+the same fixed stage-1 checkpoint (the detector frozen, the same iterations and seed) and is
+evaluated with the same test-time inputs: median |depth error| before / after refinement of the
+top-K detections matched to a GT, and Car AP|R40 refined / unrefined. Resumable per point.
+"""
 
 from __future__ import annotations
 
-import argparse
-
-HELP = "how good must the NOC be? train stage 2 per NOC quality (lidar NOC + noise) and plot the depth gain"
-DESCRIPTION = """\
-DIAGNOSTIC (it uses lidar NOC, and with --box-source gt the labels, at test time;
-docs/refinement.md). For each --noise sigma (and
---dropout share), train stage 2 of CONFIG on the same fixed stage-1 checkpoint (--init-from; the
-detector frozen, the same iterations and seed) with the cost volume fed the shards' lidar NOC plus
-that noise (model.refine.noc_source=lidar), then evaluate on the val shards with the same NOC
-setting: median |depth error| before / after refinement of the top-K detections matched to a GT
-(2D IoU >= 0.5), and Car AP|R40 refined / unrefined. One more point trains and evaluates with the
-NOC head's own prediction (noc_source=predicted), unless --no-predicted. --box-source gt
-repeats the points with the matched GT's dims, yaw and projected centre placing the NOC
-(model.refine.box_source=gt): the geometric cue made good, to see whether the learned refinement
-uses it (with the detector's box the scale ambiguity caps it; docs/refinement.md).
-
-Writes OUT/points/<name>/ (the stage-2 run, result.json), OUT/curve.json and OUT/curve.png (the
-relative median gain and the Car 3D AP@0.5 gain against the NOC L1 of the cost volume's map at the
-lidar cells, with the trained NOC head's L1 marked). Resumable per point: a finished point is
-reused, an interrupted one resumes its training from its last.pt.
-"""
+import json
+import os
+from pathlib import Path
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", metavar="CONFIG", help="stage-2 config (e.g. monojsg/configs/synth_refine.yaml) or packaged name")
-    p.add_argument("--init-from", default=None, help="the fixed stage-1 checkpoint (default: the config's model.init_from)")
-    p.add_argument("--out-dir", required=True, help="output folder (resumable)")
-    p.add_argument("--noise", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2, 0.4],
-                   help="Gaussian sigma on each lidar NOC component, one point each (none: only the predicted point)")
-    p.add_argument("--dropout", type=float, default=0.0, help="share of NOC cells replaced by uniform values (all points)")
-    p.add_argument("--no-predicted", action="store_true", help="skip the point with the NOC head's own prediction")
-    p.add_argument("--box-source", nargs="+", choices=["predicted", "gt"], default=["predicted"],
-                   help="the box geometry that places the NOC, one set of points each: 'predicted' (the "
-                        "detector's dims, yaw, projected centre) and/or 'gt' (the matched GT's: a DIAGNOSTIC "
-                        "that uses labels at test time, model.refine.box_source)")
-    p.add_argument("--plot-only", action="store_true",
-                   help="train and evaluate nothing: draw curve.json / curve.png from the points of this set "
-                        "that are finished under OUT/points (e.g. points run by several processes)")
-    p.add_argument("--iters", type=int, default=300, help="stage-2 iterations per point")
-    p.add_argument("--seed", type=int, default=0, help="seed of every point (training and the evaluation's noise)")
-    p.add_argument("--train-shards", default=None, help="default: the config's data.train_shards")
-    p.add_argument("--val-shards", default=None, help="default: the config's data.val_shards")
-    p.add_argument("--max-val-frames", type=int, default=None, help="evaluate on the first N val frames only")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
-    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="more config overrides for every point (e.g. optim.lr=2e-3)")
-
-
-def _points(args) -> list[dict]:
+def curve_points(noise: list[float], dropout: float = 0.0, predicted: bool = True,
+                 box_sources: tuple[str, ...] | list[str] = ("predicted",)) -> list[dict]:  # fmt: skip
+    """The curve's points: per box source, one lidar point per noise σ (all with ``dropout``), then the
+    NOC head's own prediction (unless not ``predicted``). Each ``{name, source, noise, dropout, box}``."""
     pts = []
-    for box in dict.fromkeys(args.box_source):
+    for box in dict.fromkeys(box_sources):
         tag = "" if box == "predicted" else "_gtbox"
-        pts += [{"name": f"lidar_noise{s:g}_drop{args.dropout:g}{tag}", "source": "lidar", "noise": float(s),
-                 "dropout": float(args.dropout), "box": box} for s in args.noise]  # fmt: skip
-        if not args.no_predicted:
+        pts += [{"name": f"lidar_noise{s:g}_drop{dropout:g}{tag}", "source": "lidar", "noise": float(s),
+                 "dropout": float(dropout), "box": box} for s in noise]  # fmt: skip
+        if predicted:
             pts.append({"name": f"predicted{tag}", "source": "predicted", "noise": 0.0, "dropout": 0.0, "box": box})
     return pts
 
 
-def _write_json(path, data) -> None:
-    import json
-    import os
-
+def _write_json(path: Path, data) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
@@ -131,17 +95,22 @@ def _plot(rows: list[dict], path) -> None:
     tmp.replace(path)
 
 
-def run(args: argparse.Namespace) -> int:
-    import json
+def refine_curve(cfg_path: str | Path, overrides: list[str], out_dir: str | Path, points: list[dict], init: str,
+                 train_shards: str, val_shards: str, iters: int = 300, seed: int = 0,
+                 max_val_frames: int | None = None, plot_only: bool = False) -> int:  # fmt: skip
+    """Train and evaluate each point (resumable), then write ``curve.json`` and ``curve.png`` under ``out_dir``.
+
+    Every point trains stage 2 of the config at ``cfg_path`` (+ ``overrides``) from the fixed stage-1
+    checkpoint ``init`` (detector frozen) with the point's test-time inputs
+    (:func:`monojsg.diagnostics.test_time.from_config`) and evaluates it on ``val_shards`` with the
+    same inputs (:func:`~monojsg.diagnostics.refine_eval.evaluate_refinement`). Prints one line per
+    point and the table; returns the exit code (2 with the error on stderr).
+    """
     import sys
     import time
-    from pathlib import Path
 
     import torch
 
-    from monojsg.cli.train import resolve_config_path
-    from monojsg.diagnostics.refine_eval import evaluate_refinement
-    from monojsg.diagnostics.test_time import from_config
     from monojsg.models import build_model
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_checkpoint, load_model_weights
@@ -151,33 +120,15 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.train.trainer import Trainer
     from monojsg.train.validation import ground_truth_from_shards
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    out = Path(args.out_dir)
+    from .refine_eval import evaluate_refinement
+    from .test_time import from_config
+
+    out = Path(out_dir)
     (out / "points").mkdir(parents=True, exist_ok=True)
-    cfg_path = resolve_config_path(args.config)
-    try:
-        base = load_config(cfg_path, args.overrides)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    init = args.init_from or base.model.init_from
-    train_shards = args.train_shards or base.data.train_shards
-    val_shards = args.val_shards or base.data.val_shards
-    for what, v in (("--init-from (a stage-1 checkpoint)", init), ("--train-shards", train_shards), ("--val-shards", val_shards)):
-        if not v:
-            print(f"error: {what} is not set (nor in {cfg_path})", file=sys.stderr)
-            return 2
-    if not Path(init).is_file():
-        print(f"error: --init-from {init}: not found", file=sys.stderr)
-        return 2
-    if not _points(args):
-        print("error: no point to run (--noise is empty and --no-predicted given)", file=sys.stderr)
-        return 2
     rows: list[dict] = []
     gt = None
     t_all = time.perf_counter()
-    for pt in _points(args):
+    for pt in points:
         pdir = out / "points" / pt["name"]
         result = pdir / "result.json"
         if result.is_file():
@@ -185,22 +136,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{pt['name']}] reused {result}")
             rows.append(_row(pt, res))
             continue
-        if args.plot_only:
+        if plot_only:
             print(f"[{pt['name']}] not finished: left out (--plot-only)")
             continue
-        sets = [*args.overrides, "model.refine.enabled=true", f"model.init_from={init}", "model.freeze_detector=true",
+        sets = [*overrides, "model.refine.enabled=true", f"model.init_from={init}", "model.freeze_detector=true",
                 f"model.refine.noc_source={pt['source']}", f"model.refine.noc_noise={pt['noise']}",
                 f"model.refine.noc_dropout={pt['dropout']}", f"model.refine.box_source={pt['box']}",
-                f"train.max_iters={args.iters}", f"seed={args.seed}",
+                f"train.max_iters={iters}", f"seed={seed}",
                 f"data.train_shards={train_shards}", "data.val_shards=null", "train.val_every=0",
                 "train.progress=false"]  # fmt: skip
         t0 = time.perf_counter()
         try:
             cfg = load_config(cfg_path, sets)
             last = pdir / "last.pt"
-            done = last.is_file() and int(load_checkpoint(last)["iteration"]) >= args.iters
+            done = last.is_file() and int(load_checkpoint(last)["iteration"]) >= iters
             if not done:
-                print(f"[{pt['name']}] training stage 2 for {args.iters} iterations "
+                print(f"[{pt['name']}] training stage 2 for {iters} iterations "
                       f"({'resuming' if last.is_file() else 'from ' + str(init)})", flush=True)  # fmt: skip
                 Trainer(cfg, pdir, test_time_inputs=from_config(cfg.model.refine)).fit(resume=last if last.is_file() else None)
             ck = load_checkpoint(last)
@@ -211,9 +162,9 @@ def run(args: argparse.Namespace) -> int:
             loader = build_loader(cfg, "val", DistInfo())
             if gt is None:
                 gt = ground_truth_from_shards(val_shards)
-            torch.manual_seed(args.seed)  # the evaluation's NOC noise draws
+            torch.manual_seed(seed)  # the evaluation's NOC noise draws
             res = evaluate_refinement(model, loader, torch.device("cpu"), cfg.model.classes, gt,
-                                      max_frames=args.max_val_frames)  # fmt: skip
+                                      max_frames=max_val_frames)  # fmt: skip
         except (ConfigError, CheckpointError, ShardError, FileNotFoundError, KeyError, ValueError) as exc:
             print(f"error: [{pt['name']}] {exc}", file=sys.stderr)
             return 2
@@ -227,8 +178,8 @@ def run(args: argparse.Namespace) -> int:
     if not rows:
         print("error: no finished point to draw", file=sys.stderr)
         return 2
-    summary = {"config": str(cfg_path), "init_from": str(init), "iters": args.iters, "seed": args.seed,
-               "train_shards": str(train_shards), "val_shards": str(val_shards), "dropout": args.dropout,
+    summary = {"config": str(cfg_path), "init_from": str(init), "iters": iters, "seed": seed,
+               "train_shards": str(train_shards), "val_shards": str(val_shards), "dropout": next((p["dropout"] for p in points if p["source"] == "lidar"), 0.0),
                "diagnostic": "noc_source=lidar uses lidar NOC and box_source=gt the labels at test time", "points": rows,
                "head_noc_l1": next((r["head_noc_l1"] for r in rows if r["head_noc_l1"] is not None), None)}  # fmt: skip
     _write_json(out / "curve.json", summary)
