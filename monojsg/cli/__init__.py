@@ -7,9 +7,12 @@ Every leaf command lives in its own module ``monojsg.cli.<name>`` that defines::
     def add_arguments(parser: argparse.ArgumentParser) -> None
     def run(args: argparse.Namespace) -> int    # exit code
 
-Command modules import heavy dependencies (torch, open3d, ...) inside ``run`` so that
-``monojsg --help`` stays fast. A module that does not exist yet is simply not offered.
-Nothing in the package imports the CLI.
+The user commands are ``monojsg.cli.<name>``; the benchmark and diagnostic commands are grouped in
+``monojsg.cli.bench`` and ``monojsg.cli.diagnose``. Options several commands share (``--set``,
+``--threads``, ``--device``, ``--no-progress``, ``--storage-options``, a preprocessing job's options)
+are defined once in :mod:`monojsg.cli.args`. Command modules import heavy dependencies (torch,
+open3d, ...) inside ``run`` so that ``monojsg --help`` stays fast. Nothing in the package imports
+the CLI (``tests/test_house.py``).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import sys
 from collections.abc import Sequence
 
 from monojsg import __version__
+from monojsg.cli.args import add_storage_options
 
 # (group, leaf) -> module; a leaf of None is a command without sub-commands.
 COMMANDS: dict[tuple[str, str | None], str] = {
@@ -57,12 +61,6 @@ STORAGE_COMMANDS = frozenset({
     ("bench", "preprocess"), ("bench", "loader"), ("bench", "preprocess-waymo"), ("bench", "report"), ("bench", "train"),
 })
 
-STORAGE_OPTIONS_HELP = (
-    "options of the object-store file system for s3:// or gs:// paths, as JSON or key=value,key=value "
-    "(e.g. endpoint_url=http://127.0.0.1:9000,region=us-east-1); credentials otherwise come from the "
-    "standard environment (AWS_ACCESS_KEY_ID, AWS_ENDPOINT_URL, GOOGLE_APPLICATION_CREDENTIALS, ...)"
-)
-
 GROUP_HELP = {
     "synth": "generate the embedded default dataset (synthetic KITTI-format scenes)",
     "preprocess": "one-time jobs: turn a dataset into versioned Parquet shards",
@@ -77,15 +75,6 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
     """Keeps the line breaks of a command's description and shows every flag's default."""
 
 
-def _load(module_name: str):
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:  # only a missing command module is tolerated
-        if exc.name == module_name:
-            return None
-        raise
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="monojsg",
@@ -97,9 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     top.required = True
     groups: dict[str, argparse._SubParsersAction] = {}
     for (group, leaf), module_name in COMMANDS.items():
-        module = _load(module_name)
-        if module is None:
-            continue
+        module = importlib.import_module(module_name)
         kwargs = dict(
             help=module.HELP,
             description=getattr(module, "DESCRIPTION", module.HELP),
@@ -115,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
             sub = groups[group].add_parser(leaf, **kwargs)
         module.add_arguments(sub)
         if (group, leaf) in STORAGE_COMMANDS and not any("--storage-options" in a.option_strings for a in sub._actions):
-            sub.add_argument("--storage-options", default=None, metavar="OPTS", help=STORAGE_OPTIONS_HELP)
+            add_storage_options(sub)
         sub.set_defaults(_run=module.run)
     return parser
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides
+
 HELP = "export a trained model (detector + cost-volume refinement) to ONNX"
 DESCRIPTION = """\
 Export a checkpoint of `monojsg train` as one ONNX graph: the DLA-34 detector, the decoding (peaks,
@@ -30,8 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="input size (default: the checkpoint's data.loader.input_size)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (grid_sample needs >= 16)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value of the checkpoint (repeatable), e.g. model.refine.top_k=50")
+    add_overrides(p, "override a config value of the checkpoint, e.g. model.refine.top_k=50")
     p.add_argument("--check", action="store_true", help="run the graph in onnxruntime and compare with PyTorch")
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_device, add_overrides, add_progress, add_threads, apply_threads
+
 HELP = "run a trained model over shards: KITTI result files per frame and a timing summary"
 DESCRIPTION = """\
 Run a checkpoint of `monojsg train` (stage 1 or stage 2) over a shard directory and write one KITTI
@@ -28,15 +30,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", required=True, help="shard directory (with manifest.json) to run on")
     parser.add_argument("--out-dir", required=True, help="where the result files and timing.json go")
     parser.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value of the checkpoint (repeatable), e.g. model.refine.top_k=50")
+    add_overrides(parser, "override a config value of the checkpoint, e.g. model.refine.top_k=50")
     parser.add_argument("--batch-size", type=int, default=1, help="images per forward pass (timing: use 1)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 … or auto")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    add_device(parser)
+    add_threads(parser)
     parser.add_argument("--warmup", type=int, default=1, help="batches left out of the timing statistics")
     parser.add_argument("--resume", action="store_true", help="skip frames whose result file already exists")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    add_progress(parser)
     parser.add_argument("--depth-report", action="store_true",
                         help="also write R/depth_report.json: for the proposals matched to a GT (2D IoU >= "
                              "--match-iou), |depth error| before (proposal depth) and after refinement "
@@ -84,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     try:
         # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_job_arguments
+
 HELP = "turn a KITTI object-detection tree into Parquet shards (images, labels, NOC targets, visible masks)"
 DESCRIPTION = (
     "One-time job. For every frame: the original image bytes, P2 and lidar->camera, every label (DontCare "
@@ -22,23 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--root-path", required=True,
                    help="folder that holds training/ and testing/ (the object/ nesting is accepted too)")
-    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
     p.add_argument("--split", default=None,
                    help="train | val | trainval | test, or NAME for any <root>/ImageSets/NAME.txt (ids from "
                         "training/, or testing/ for names starting with 'test'), or a path to an id file; "
                         "default: every frame of training/")
-    p.add_argument("--workers", type=int, default=1,
-                   help="1: convert in this process; N: N worker processes (or N CPUs of a local Ray instance), each "
-                        "converting and writing whole shards (output does not depend on it)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local processes, or one Ray task per shard (needs 'pip install monojsg[ray]')")
-    p.add_argument("--ray-address", default=None,
-                   help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
-    p.add_argument("--max-retries", type=int, default=1,
-                   help="retries of a shard whose worker died (OOM kill, crash) before the job fails naming it")
-    p.add_argument("--resume", action="store_true",
-                   help="reuse shards whose fingerprint matches (config, code, schema version, input files' sizes and "
-                        "mtimes); prints what is reused and why the rest is redone")
     p.add_argument("--frames-per-shard", type=int, default=DEFAULT_FRAMES_PER_SHARD, help="frames per Parquet file")
     p.add_argument("--box-margin", type=float, default=DEFAULT_MARGIN,
                    help="total enlargement of each box dimension for the NOC in-box test, metres "
@@ -47,10 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="points lower than this above a box's bottom face are ground, never NOC (metres)")
     p.add_argument("--no-lidar-column", action="store_true",
                    help="leave the optional lidar_xyz column null (smaller shards)")
-    p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
-                   help="bad input file: stop with a non-zero exit code, or record the frame as skipped and go on")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_job_arguments(p, "shard", "input files'")
 
 
 def run(args: argparse.Namespace) -> int:

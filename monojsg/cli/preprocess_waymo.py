@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_job_arguments
+
 HELP = "turn Waymo Open Dataset segments (v2 Parquet, or v1 TFRecord without TensorFlow) into Parquet shards"
 DESCRIPTION = (
     "One-time job, one shard per segment (<out-dir>/waymo-<split>-<segment>.parquet + manifest.json), the same "
@@ -25,23 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root-path", required=True,
                    help="v2: folder holding <split>/<component>/<segment>.parquet; v1: folder of *.tfrecord "
                         "segments (or of <split>/*.tfrecord)")
-    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
     p.add_argument("--split", default="training", help="training | validation | testing")
     p.add_argument("--format", dest="fmt", choices=("v2", "v1"), default="v2", help="input format")
     p.add_argument("--frame-stride", type=int, default=1,
                    help="keep every N-th frame of a segment in time order (the paper: 3 for training, 1 for validation)")
     p.add_argument("--camera", default="FRONT", help="camera: FRONT, FRONT_LEFT, FRONT_RIGHT, SIDE_LEFT, SIDE_RIGHT")
-    p.add_argument("--workers", type=int, default=1,
-                   help="1: convert in this process; N: N segments in parallel (processes, or the CPUs of a local Ray "
-                        "instance); output does not depend on it")
-    p.add_argument("--max-retries", type=int, default=1,
-                   help="retries of a segment whose worker died (OOM kill, crash) before the job fails naming it")
-    p.add_argument("--resume", action="store_true",
-                   help="reuse shards whose fingerprint matches (config, code, schema version, the segment's files' "
-                        "sizes and mtimes); prints what is reused and why the rest is redone")
-    p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
-                   help="bad segment: stop with a non-zero exit code naming segment and component, or record it "
-                        "as skipped in the manifest and go on")
     p.add_argument("--box-margin", type=float, default=DEFAULT_MARGIN,
                    help="total enlargement of each box dimension for the NOC in-box test, metres (as KITTI)")
     p.add_argument("--returns", default="1,2", help="range-image returns to use: 1 or 1,2")
@@ -49,12 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drop boxes with fewer lidar points (Waymo's num_lidar_points_in_box)")
     p.add_argument("--no-lidar-column", action="store_true", help="leave the optional lidar_xyz column null")
     p.add_argument("--segments", default=None, help="comma-separated segment names to convert (default: all)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local processes, or one Ray task per segment (needs 'pip install monojsg[ray]')")
-    p.add_argument("--ray-address", default=None,
-                   help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_job_arguments(p, "segment", "the segment's files'")
 
 
 def format_summary(s: dict) -> str:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_progress
+
 HELP = "inspect a whole shard set: per-object quality tables, coverage plots, galleries, a diff of two sets"
 DESCRIPTION = (
     "Streams over the shards' row groups (bounded memory, the image bytes are never read for the tables) and "
@@ -27,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-html", action="store_true", help="only the tables and summary.json (no plots, no crops)")
     p.add_argument("--no-lidar", action="store_true",
                    help="skip num_lidar_in_camera (does not read the lidar_xyz column)")  # fmt: skip
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(p)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from monojsg.cli.args import add_progress
+
 HELP = "generate synthetic KITTI-format scenes (rendered images, simulated HDL-64E lidar, labels)"
 DESCRIPTION = (
     "Write D/training/{image_2,calib,label_2,velodyne,planes} and D/ImageSets/{train,val,trainval}.txt in "
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-meshes", action="store_true",
                         help="also write training/meshes/XXXXXX.npz (camera-frame object meshes, for checks)")
     parser.add_argument("--resume", action="store_true", help="skip frames whose files all exist")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides, add_threads, apply_threads
+
 HELP = "train the detector (stage 1) or MonoJSG (stage 2, model.refine.enabled) from shards"
 DESCRIPTION = """\
 Train from a YAML config (a path, or the name of a packaged config: kitti, waymo, synth).
@@ -21,12 +23,11 @@ loader's position). Multi-GPU: torchrun --nproc-per-node N -m monojsg train CONF
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", metavar="CONFIG", help="YAML config file, or a packaged config name (kitti, waymo, synth)")
-    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="override config values (dotted keys, YAML values); repeatable")  # fmt: skip
+    add_overrides(p)
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
                    help="resume from CKPT, or from WORK_DIR/last.pt when no path is given")  # fmt: skip
     p.add_argument("--work-dir", default=None, help="run folder (default: runs/<config name>)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_threads(p)
 
 
 def resolve_config_path(name: str):
@@ -47,8 +48,6 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    import torch
-
     from monojsg.diagnostics.test_time import from_config
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError
@@ -56,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.train.distributed import cleanup, init_distributed
     from monojsg.train.trainer import Trainer
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     cfg_path = resolve_config_path(args.config)
     try:
         cfg = load_config(cfg_path, args.overrides)

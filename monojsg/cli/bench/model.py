@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_threads
+
 HELP = "time the detector (forward, forward+backward, peak memory) and the refinement's added cost"
 DESCRIPTION = """\
 At batch 1 and 1280×384 by default: the stage-1 detector's inference (forward + decoding) and
@@ -21,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="all", help="cpu, cuda, or all (cpu, plus cuda when available)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs (median) after --warmup runs")
     p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_threads(p, default=1)
     p.add_argument("--head-conv", type=int, default=256, help="head channels (kitti.yaml: 256)")
     p.add_argument("--no-memory", action="store_true", help="skip the CPU peak-RSS child processes")
     p.add_argument("--no-refine", action="store_true", help="only the detector")

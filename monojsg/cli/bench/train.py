@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_device, add_overrides, add_threads
+
 HELP = "time training steps of a config: iterations/s, samples/s, data-wait share, peak memory"
 DESCRIPTION = """\
 Runs the real trainer (monojsg.train.Trainer: the same forward, loss, backward, clipping and AdamW
@@ -24,15 +26,14 @@ Timings on a machine shared with other jobs are pessimistic; compare figures of 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", metavar="CONFIG", help="YAML config or packaged config name (kitti_monojsg, synth, ...)")
-    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="override config values (dotted keys, YAML values)")
+    add_overrides(p)
     p.add_argument("--iters", type=int, default=10, help="timed iterations")
     p.add_argument("--warmup", type=int, default=2, help="iterations before the timed ones")
     p.add_argument("--amp", nargs="+", default=None, metavar="MODE",
                    help="train.amp settings to compare (auto, bf16, fp16, off); default: the config's")
     p.add_argument("--fake", action="store_true", help="replay two synthetic batches instead of reading shards")
-    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 … or auto")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    add_device(p)
+    add_threads(p)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
 
 

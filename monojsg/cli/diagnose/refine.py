@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides, add_progress, add_threads, apply_threads
+
 HELP = "how far could the refinement bring the depth? the 2D-3D constraint's ceiling from lidar NOC"
 DESCRIPTION = """\
 Before (or instead of) training the refinement, measure what its geometric constraint can deliver
@@ -32,11 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--match-iou", type=float, default=0.5, help="2D IoU for matching a proposal to a GT")
     p.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value of the checkpoint (repeatable)")
+    add_threads(p)
+    add_overrides(p, "override a config value of the checkpoint")
     p.add_argument("--json", default=None, help="write the summary here")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    add_progress(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     try:
         ckpt, cfg = open_checkpoint(args.checkpoint, args.overrides)
     except CheckpointError as exc:

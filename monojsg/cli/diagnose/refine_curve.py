@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides, add_threads, apply_threads
+
 HELP = "how good must the NOC be? train stage 2 per NOC quality (lidar NOC + noise) and plot the depth gain"
 DESCRIPTION = """\
 DIAGNOSTIC (it uses lidar NOC, and with --box-source gt the labels, at test time;
@@ -45,23 +47,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-shards", default=None, help="default: the config's data.train_shards")
     p.add_argument("--val-shards", default=None, help="default: the config's data.val_shards")
     p.add_argument("--max-val-frames", type=int, default=None, help="evaluate on the first N val frames only")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
-    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="more config overrides for every point (e.g. optim.lr=2e-3)")
+    add_threads(p)
+    add_overrides(p, "more config overrides for every point (e.g. optim.lr=2e-3)")
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    import torch
-
     from monojsg.cli.train import resolve_config_path
     from monojsg.diagnostics.refine_curve import curve_points, refine_curve
     from monojsg.train.config import ConfigError, load_config
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     cfg_path = resolve_config_path(args.config)
     try:
         base = load_config(cfg_path, args.overrides)

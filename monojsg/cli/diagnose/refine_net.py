@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides, add_threads
+
 HELP = "train the refinement network alone on cars with exact NOC: does it read depth from the cue?"
 DESCRIPTION = """\
 Trains the refinement network (no detector) on random one-car images of the synthetic default's
@@ -40,10 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="keep the exact NOC on the car's cells of this share of the rows only, uniform junk "
                         "elsewhere (as lidar covers part of a car); the kept cells are the NOC confidence")
     p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (the stage-2 configs' 2e-3)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="a model.refine option for every variant, e.g. --set num_candidates=16 (repeatable)")
+    add_overrides(p, "a model.refine option for every variant, e.g. --set num_candidates=16")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_threads(p, default=1)
     p.add_argument("--json", default=None, help="write the rows here")
 
 
