@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from monojsg.train.config import load_config
+from monojsg.train.config import load_config, resolve_config_path
 from monojsg.train.data import build_loader
 from monojsg.train.distributed import DistInfo
 
-from monojsg.cli.train import resolve_config_path
 from monojsg.models import build_model
 from monojsg.testing.shards import write_synthetic_shards
 

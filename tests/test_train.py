@@ -60,7 +60,7 @@ def test_config_yaml_overrides_errors_and_round_trip(tmp_path):
 
 
 def test_packaged_configs_load():
-    from monojsg.cli.train import resolve_config_path
+    from monojsg.train.config import resolve_config_path
 
     for name, size in (("kitti", [384, 1280]), ("waymo", [640, 960]), ("synth", [128, 416])):
         cfg = load_config(resolve_config_path(name))

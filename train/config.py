@@ -288,3 +288,16 @@ def save_config(cfg: ExperimentConfig, path: str | Path) -> Path:
 def replace(cfg: Any, **changes: Any) -> Any:
     """``dataclasses.replace`` re-exported for callers building configs in code."""
     return dataclasses.replace(cfg, **changes)
+
+
+def resolve_config_path(name: str) -> Path:
+    """A file path, or ``monojsg/configs/<name>.yaml`` for a packaged config name."""
+    from importlib.resources import files
+
+    p = Path(name)
+    if p.is_file():
+        return p
+    packaged = Path(str(files("monojsg") / "configs" / f"{p.stem if p.suffix else name}.yaml"))
+    if not p.suffix and packaged.is_file():
+        return packaged
+    return p

@@ -32,8 +32,7 @@ def measure(config: str, overrides: list[str], iters: int = 10, warmup: int = 2,
 
     import torch
 
-    from monojsg.cli.train import resolve_config_path
-    from monojsg.train.config import load_config
+    from monojsg.train.config import load_config, resolve_config_path
     from monojsg.train.trainer import Trainer, resolve_amp, resolve_channels_last
 
     if threads > 0:

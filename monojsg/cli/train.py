@@ -30,20 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_threads(p)
 
 
-def resolve_config_path(name: str):
-    """A file path, or ``monojsg/configs/<name>.yaml`` for a packaged config name."""
-    from importlib.resources import files
-    from pathlib import Path
-
-    p = Path(name)
-    if p.is_file():
-        return p
-    packaged = Path(str(files("monojsg") / "configs" / f"{p.stem if p.suffix else name}.yaml"))
-    if not p.suffix and packaged.is_file():
-        return packaged
-    return p
-
-
 def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
@@ -51,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.diagnostics.test_time import from_config
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError
-    from monojsg.train.config import ConfigError, load_config
+    from monojsg.train.config import ConfigError, load_config, resolve_config_path
     from monojsg.train.distributed import cleanup, init_distributed
     from monojsg.train.trainer import Trainer
 

@@ -55,9 +55,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from monojsg.cli.train import resolve_config_path
     from monojsg.diagnostics.refine_curve import curve_points, refine_curve
-    from monojsg.train.config import ConfigError, load_config
+    from monojsg.train.config import ConfigError, load_config, resolve_config_path
 
     apply_threads(args)
     cfg_path = resolve_config_path(args.config)
