@@ -126,7 +126,7 @@ def build_initialised_model(cfg: ExperimentConfig, log=print, test_time_inputs: 
     """``build_model`` + the weight files named in the config (``backbone.pretrained``, ``init_from``).
 
     Models never read files; this is where they are read. ``test_time_inputs``: the refinement's
-    controlled inputs (:mod:`monojsg.models.test_time`), handed to ``build_model``.
+    controlled inputs (:mod:`monojsg.models.refine_inputs`), handed to ``build_model``.
     """
     mc = cfg.model
     torch.manual_seed(cfg.seed)
@@ -166,7 +166,7 @@ class Trainer:
         val_gt: ``{frame_id: KittiObjects}`` ground truth in original image coordinates for the
             validation hook (built from ``cfg.data.val_shards`` when not given).
         callbacks: ``f(trainer, iteration, record)`` called after every logged iteration (tests).
-        test_time_inputs: the refinement's controlled inputs (:mod:`monojsg.models.test_time`;
+        test_time_inputs: the refinement's controlled inputs (:mod:`monojsg.models.refine_inputs`;
             the command line builds them from ``model.refine`` with the diagnostics).
     """
 

@@ -13,7 +13,7 @@ detector's dims are 7–20 % off on the synthetic default (``docs/refinement.md`
   proposal's, so the refinement still has to find the depth. **This uses labels at test time**: a
   measuring device, never a result to report.
 
-:class:`GtBoxInput` is the test-time input (:mod:`monojsg.models.test_time`) that does this.
+:class:`GtBoxInput` is the test-time input (:mod:`monojsg.models.refine_inputs`) that does this.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from monojsg.models.cost_volume import Proposals
-from monojsg.models.test_time import RefineInputs
+from monojsg.models.refine_inputs import RefineInputs
 
 #: ``model.refine.box_source`` values.
 BOX_SOURCES = ("predicted", "gt")

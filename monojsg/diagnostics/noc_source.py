@@ -12,7 +12,7 @@ the cost volume sees (the detector's own NOC head and its losses are untouched):
 - ``noc_noise`` σ: Gaussian noise on each NOC component of every cell;
 - ``noc_dropout`` p: the share of cells whose NOC is replaced by a uniform value in [−1, 1]³.
 
-:class:`NocInput` is the test-time input (:mod:`monojsg.models.test_time`) that does this; with
+:class:`NocInput` is the test-time input (:mod:`monojsg.models.refine_inputs`) that does this; with
 ``lidar`` the lidar cells also become the cost volume's NOC confidence. The model measures the map
 it was given against the lidar targets (:func:`monojsg.models.losses.noc_l1`, mean |Δ| per component
 over the lidar cells): the x axis of ``monojsg diagnose refine-curve``.
@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from monojsg.models.losses import lidar_noc_on_grid
-from monojsg.models.test_time import RefineInputs
+from monojsg.models.refine_inputs import RefineInputs
 
 #: ``model.refine.noc_source`` values.
 NOC_SOURCES = ("predicted", "lidar")

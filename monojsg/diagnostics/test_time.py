@@ -2,7 +2,7 @@
 
 ``from_config(cfg.model.refine)`` turns ``model.refine.box_source / noc_source / noc_noise /
 noc_dropout`` into the test-time inputs that ``build_model(cfg, test_time_inputs=...)`` plugs into
-MonoJSG (:mod:`monojsg.models.test_time`): :class:`~monojsg.diagnostics.box_source.GtBoxInput`
+MonoJSG (:mod:`monojsg.models.refine_inputs`): :class:`~monojsg.diagnostics.box_source.GtBoxInput`
 first (the proposals' geometry), then :class:`~monojsg.diagnostics.noc_source.NocInput` (the NOC
 map). Each uses labels or lidar at test time: a measuring device, never a result to report. The
 method's config gives none. A new controlled input is a class with a ``name`` and
@@ -12,7 +12,7 @@ method's config gives none. A new controlled input is a class with a ``name`` an
 from __future__ import annotations
 
 from monojsg.models.config import RefineConfig
-from monojsg.models.test_time import InputHook
+from monojsg.models.refine_inputs import InputHook
 
 from .box_source import BOX_SOURCES, GtBoxInput
 from .noc_source import NocInput

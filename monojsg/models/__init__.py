@@ -33,7 +33,7 @@ from .detector import DETECTOR_PREFIXES, CenterNet3D
 def build_model(cfg: ModelConfig, test_time_inputs: Iterable = ()) -> nn.Module:
     """The stage-1 :class:`CenterNet3D`, or ``monojsg.models.monojsg_model.MonoJSG`` when ``cfg.refine.enabled``.
 
-    ``test_time_inputs`` are the refinement's controlled inputs (:mod:`monojsg.models.test_time`;
+    ``test_time_inputs`` are the refinement's controlled inputs (:mod:`monojsg.models.refine_inputs`;
     ``monojsg.diagnostics.test_time.from_config(cfg.refine)``); the stage-1 detector takes none.
 
     Parameters matching ``cfg.freeze_prefixes`` (and the detector's prefixes with

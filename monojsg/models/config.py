@@ -173,7 +173,7 @@ class RefineConfig:
     #: (2D IoU ≥ ``iou_threshold``) (``monojsg.diagnostics.box_source``; ``monojsg diagnose refine-curve``).
     box_source: str = "predicted"
 
-    #: The keys above that ask for a test-time input of the diagnostics (``monojsg.models.test_time``),
+    #: The keys above that ask for a test-time input of the diagnostics (``monojsg.models.refine_inputs``),
     #: with the value of the method (the default).
     TEST_TIME_KEYS: ClassVar[tuple[str, ...]] = ("noc_source", "noc_noise", "noc_dropout", "box_source")
 

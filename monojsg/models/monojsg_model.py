@@ -13,7 +13,7 @@ stage-1 checkpoint loads as is and ``freeze_detector`` freezes exactly the detec
   detector alone on the same forward pass.
 
 ``MonoJSG(cfg, test_time_inputs=[...])`` plugs controlled inputs of the diagnostics into the
-refinement (:mod:`monojsg.models.test_time`); the method has none.
+refinement (:mod:`monojsg.models.refine_inputs`); the method has none.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from .detector import CenterNet3D
 from .losses import gather_at, laplacian_depth_loss, noc_l1
 from .matching import match_proposals
 from .refine import DepthRefiner
-from .test_time import InputHook, RefineInputs, check_test_time_inputs
+from .refine_inputs import InputHook, RefineInputs, check_test_time_inputs
 
 #: Keys of ``forward``'s output that carry the refinement (all ``Tensor[N, ...]`` over the proposals).
 REFINE_KEYS = (
@@ -95,7 +95,7 @@ class MonoJSG(CenterNet3D):
 
     def __init__(self, cfg: ModelConfig, test_time_inputs: Iterable[InputHook] = ()) -> None:
         super().__init__(cfg)
-        #: the controlled inputs applied before the cost volume, in order (:mod:`monojsg.models.test_time`)
+        #: the controlled inputs applied before the cost volume, in order (:mod:`monojsg.models.refine_inputs`)
         self.test_time_inputs = check_test_time_inputs(test_time_inputs)
         requested = cfg.refine.test_time_settings()
         if requested and not self.test_time_inputs:
