@@ -10,10 +10,10 @@ import subprocess
 import sys
 
 import numpy as np
-from monojsg.datasets.testing import make_frame_record
-from monojsg.preprocessing.waymo.synthetic import SyntheticConfig, write_synthetic_segment
 
 from monojsg.schema import Manifest, ShardEntry, write_shard
+from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
+from monojsg.testing.shards import make_frame_record
 
 SHARDS = 300
 SEG = "10203656353524179475_7625_000_7645_000"
