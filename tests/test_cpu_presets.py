@@ -6,9 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from monojsg.train.config import load_config
-
-from monojsg.cli.train import resolve_config_path
+from monojsg.train.config import load_config, resolve_config_path
 
 #: preset → (paper config it reduces, input size (H, W))
 PRESETS = {"kitti_cpu": ("kitti_monojsg", [128, 416]), "waymo_cpu": ("waymo_monojsg", [192, 288])}

@@ -8,16 +8,16 @@ import pytest
 import torch
 
 from monojsg.cli import main
+from monojsg.testing.shards import write_synthetic_shards
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
 def tiny_shards(tmp_path_factory):
-    testing = pytest.importorskip("monojsg.datasets.testing")
     root = tmp_path_factory.mktemp("shards")
-    testing.write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
-    testing.write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
+    write_synthetic_shards(root / "train", 4, frames_per_shard=4, row_group_frames=2, seed=1, width=256, height=78)
+    write_synthetic_shards(root / "val", 2, frames_per_shard=2, row_group_frames=2, seed=2, width=256, height=78)
     return root
 
 
@@ -49,7 +49,7 @@ def test_cli_train_on_shards_with_validation_and_resume(tiny_shards, tmp_path, c
     assert (work / "config.yaml").is_file() and list((work / "tb").iterdir())
     ck = torch.load(work / "last.pt", weights_only=True)
     assert ck["loader"]["position"] == 2 and ck["epoch"] == 1  # 4 frames / batch 2: epoch 1, batch 1
-    assert ck["loader"]["shuffle_row_groups"] == 2 and ck["loader"]["shuffle_buffer"] == 4  # from data.loader
+    assert ck["loader"]["canonical_partitions"] == 2 and ck["loader"]["shuffle_buffer"] == 4  # from data.loader (M = 2 x 1 process)
     # continue the same run to 4 iterations
     assert main(_args(tiny_shards, work, "train.max_iters=4", "train.ckpt_every=2") + ["--resume"]) == 0
     log = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]

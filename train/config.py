@@ -32,8 +32,9 @@ class DataConfig:
 
     ``loader`` holds ``monojsg.datasets`` ``LoaderConfig`` fields (``input_size: [H, W]``,
     ``max_objects``, ``flip_prob``, ``noc_stride``, ...) and the stream's ``StreamConfig`` fields
-    (``shuffle_row_groups``, ``shuffle_buffer``, ``read_ahead``, ``cache_dir``, ``cache_bytes``,
-    ``storage_options``, ``persistent_workers``, ``normalize_on_device``; docs/loader.md); they
+    (``shuffle_row_groups``, ``canonical_partitions``, ``shuffle_buffer``, ``read_ahead``, ``download_ahead``,
+    ``cache_dir``, ``cache_bytes``, ``storage_options``, ``persistent_workers``, ``normalize_on_device``;
+    docs/loader.md); they
     are validated by the loader itself. ``train_shards`` / ``val_shards`` may be object-store URIs.
     """
 
@@ -291,3 +292,16 @@ def save_config(cfg: ExperimentConfig, path: str | Path) -> Path:
 def replace(cfg: Any, **changes: Any) -> Any:
     """``dataclasses.replace`` re-exported for callers building configs in code."""
     return dataclasses.replace(cfg, **changes)
+
+
+def resolve_config_path(name: str) -> Path:
+    """A file path, or ``monojsg/configs/<name>.yaml`` for a packaged config name."""
+    from importlib.resources import files
+
+    p = Path(name)
+    if p.is_file():
+        return p
+    packaged = Path(str(files("monojsg") / "configs" / f"{p.stem if p.suffix else name}.yaml"))
+    if not p.suffix and packaged.is_file():
+        return packaged
+    return p

@@ -59,6 +59,7 @@ def load_inference_model(
     cfg: ExperimentConfig | None = None,
     no_refine: bool = False,
     refine_options: dict[str, Any] | None = None,
+    inputs_for: Callable[[Any], tuple] | None = None,
     device: str = "auto",
     log: Callable[[str], None] | None = None,
 ) -> InferenceModel:
@@ -70,9 +71,11 @@ def load_inference_model(
             checkpoint must fit it: a detector tensor it lacks or holds in another shape is an error.
         no_refine: the detector alone (the refinement is not even built).
         refine_options: ``model.refine`` fields to set (``infer``'s diagnostic flags).
+        inputs_for: ``model.refine`` config → the model's test-time inputs (the hook of
+            :func:`monojsg.models.build_model`; the diagnostics' ``from_config``), None for none.
         log: where warnings go (default: stderr).
     Raises:
-        CheckpointError naming the file.
+        CheckpointError naming the file; ValueError for test-time inputs the model cannot take.
     """
     log = log or (lambda m: print(m, file=sys.stderr))
     ckpt, own = open_checkpoint(checkpoint, list(overrides))
@@ -84,7 +87,7 @@ def load_inference_model(
         cfg.model.refine.enabled = False
     from monojsg.models import build_model
 
-    model = build_model(cfg.model)
+    model = build_model(cfg.model, inputs_for(cfg.model.refine) if inputs_for is not None else ())
     report = load_model_weights(model, ckpt["model"], str(checkpoint))
     bad = [k for k in report["missing"] + report["mismatched"] if not k.startswith("refiner.")]
     if bad:
@@ -127,48 +130,48 @@ def infer_shards(
     from monojsg.datasets.config import LoaderConfig
     from tqdm import tqdm
 
-    from .trainer import move_to
+    from .data import move_to
 
     model, device = net.model, net.device
     loader_cfg = LoaderConfig.from_dict(dict(net.cfg.data.loader))
-    frames = ShardFrames(shards, loader_cfg, augment=False)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ids = frames.frame_ids
-    todo = list(range(len(ids) if max_frames is None else min(max_frames, len(ids))))
-    if resume:
-        todo = [i for i in todo if not (out / result_file_name(ids[i])).is_file()]
-    times_ms: list[float] = []
-    data_s = 0.0
-    n_written = n_objects = 0
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    bar = tqdm(total=len(todo), unit="img", disable=not progress, desc="infer")
-    t_start = time.perf_counter()
-    for bi, start in enumerate(range(0, len(todo), batch_size)):
-        t0 = time.perf_counter()
-        batch = move_to(collate([frames[i] for i in todo[start : start + batch_size]]), device)
-        data_s += time.perf_counter() - t0
-        with torch.no_grad():
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            t1 = time.perf_counter()
-            outputs = model(batch)
-            dets = model.predict(batch, outputs)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            dt = time.perf_counter() - t1
-        if on_batch is not None:
-            on_batch(outputs, batch)
-        if bi >= warmup:
-            times_ms += [1000.0 * dt / len(dets)] * len(dets)
-        for fid, objs in zip(batch["frame_id"], dets):
-            write_kitti_label(out / result_file_name(fid), objs, with_score=True)
-            n_written += 1
-            n_objects += len(objs)
-        bar.update(len(dets))
-        bar.set_postfix(ms=f"{1000.0 * dt / len(dets):.0f}")
-    bar.close()
+    with ShardFrames(shards, loader_cfg, augment=False) as frames:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        ids = frames.frame_ids
+        todo = list(range(len(ids) if max_frames is None else min(max_frames, len(ids))))
+        if resume:
+            todo = [i for i in todo if not (out / result_file_name(ids[i])).is_file()]
+        times_ms: list[float] = []
+        data_s = 0.0
+        n_written = n_objects = 0
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        bar = tqdm(total=len(todo), unit="img", disable=not progress, desc="infer")
+        t_start = time.perf_counter()
+        for bi, start in enumerate(range(0, len(todo), batch_size)):
+            t0 = time.perf_counter()
+            batch = move_to(collate([frames[i] for i in todo[start : start + batch_size]]), device)
+            data_s += time.perf_counter() - t0
+            with torch.no_grad():
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                t1 = time.perf_counter()
+                outputs = model(batch)
+                dets = model.predict(batch, outputs)
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                dt = time.perf_counter() - t1
+            if on_batch is not None:
+                on_batch(outputs, batch)
+            if bi >= warmup:
+                times_ms += [1000.0 * dt / len(dets)] * len(dets)
+            for fid, objs in zip(batch["frame_id"], dets):
+                write_kitti_label(out / result_file_name(fid), objs, with_score=True)
+                n_written += 1
+                n_objects += len(objs)
+            bar.update(len(dets))
+            bar.set_postfix(ms=f"{1000.0 * dt / len(dets):.0f}")
+        bar.close()
     wall = time.perf_counter() - t_start
     t = np.asarray(times_ms) if times_ms else np.zeros(0)
     rc = net.cfg.model.refine

@@ -39,6 +39,7 @@ from .checkpoint import (
     set_rng_state,
 )
 from .config import ExperimentConfig, OptimConfig, save_config, to_dict
+from .data import move_to
 
 #: Validation scalars printed on the console (all of them go to log.jsonl / TensorBoard).
 HEADLINE_VAL_KEYS = ("val/frames", "val/detections", "val/Car_bev_moderate_R40_loose", "val/Car_3d_moderate_R40_loose",
@@ -121,24 +122,15 @@ def resolve_channels_last(mode: bool | str, device: torch.device) -> bool:
     return mode == "on" or (mode == "auto" and device.type == "cuda")
 
 
-def move_to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
-    """The batch's tensors on ``device``: non-blocking copies (the shard loader pins its batches on
-    CUDA), the image in channels-last layout when asked."""
-    if device.type != "cpu":
-        batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
-    if channels_last and torch.is_tensor(batch.get("image")) and batch["image"].dim() == 4:
-        batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
-    return batch
-
-
-def build_initialised_model(cfg: ExperimentConfig, log=print) -> nn.Module:
+def build_initialised_model(cfg: ExperimentConfig, log=print, test_time_inputs: Iterable = ()) -> nn.Module:
     """``build_model`` + the weight files named in the config (``backbone.pretrained``, ``init_from``).
 
-    Models never read files; this is where they are read.
+    Models never read files; this is where they are read. ``test_time_inputs``: the refinement's
+    controlled inputs (:mod:`monojsg.models.refine_inputs`), handed to ``build_model``.
     """
     mc = cfg.model
     torch.manual_seed(cfg.seed)
-    model = build_model(mc)
+    model = build_model(mc, test_time_inputs)
     if mc.backbone.pretrained:
         from .checkpoint import CheckpointError
 
@@ -174,6 +166,8 @@ class Trainer:
         val_gt: ``{frame_id: KittiObjects}`` ground truth in original image coordinates for the
             validation hook (built from ``cfg.data.val_shards`` when not given).
         callbacks: ``f(trainer, iteration, record)`` called after every logged iteration (tests).
+        test_time_inputs: the refinement's controlled inputs (:mod:`monojsg.models.refine_inputs`;
+            the command line builds them from ``model.refine`` with the diagnostics).
     """
 
     def __init__(
@@ -186,8 +180,10 @@ class Trainer:
         val_gt: dict | None = None,
         device: str | torch.device | None = None,
         callbacks: list | None = None,
+        test_time_inputs: Iterable = (),
     ) -> None:
         self.cfg = cfg
+        self.test_time_inputs = tuple(test_time_inputs)
         self.work_dir = Path(work_dir)
         self.dist = distr.current()
         if device is None:
@@ -232,7 +228,7 @@ class Trainer:
         if self.device.type == "cuda":
             # cudnn autotuning picks the fastest kernels per input shape; determinism needs it off
             torch.backends.cudnn.benchmark = bool(tc.cudnn_benchmark and not tc.deterministic)
-        self.model = build_initialised_model(cfg, self._print).to(self.device)
+        self.model = build_initialised_model(cfg, self._print, self.test_time_inputs).to(self.device)
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)  # 4-D weights only
         if tc.compile:
@@ -329,7 +325,8 @@ class Trainer:
         self.iteration = int(ck["iteration"])
         self.epoch = int(ck["epoch"])
         if ck.get("loader") is not None and hasattr(self.train_loader, "load_state_dict"):
-            # the shard loader resumes on any world size / workers / batch size (a global position)
+            # the shard loader resumes on any world size / workers / batch size whose ranks x workers divides
+            # its canonical partition count (per-partition offsets)
             if hasattr(self.train_loader, "set_epoch"):
                 self.train_loader.set_epoch(self.epoch)
             self.train_loader.load_state_dict(ck["loader"])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_overrides
+
 HELP = "export a trained model (detector + cost-volume refinement) to ONNX"
 DESCRIPTION = """\
 Export a checkpoint of `monojsg train` as one ONNX graph: the DLA-34 detector, the decoding (peaks,
@@ -30,8 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="input size (default: the checkpoint's data.loader.input_size)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (grid_sample needs >= 16)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value of the checkpoint (repeatable), e.g. model.refine.top_k=50")
+    add_overrides(p, "override a config value of the checkpoint, e.g. model.refine.top_k=50")
     p.add_argument("--check", action="store_true", help="run the graph in onnxruntime and compare with PyTorch")
 
 
@@ -59,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
     if size[0] % 32 or size[1] % 32:
         print(f"error: input size {size}: H and W must be multiples of 32 (DLA-34)", file=sys.stderr)
         return 2
+    if cfg.model.refine.enabled and cfg.model.refine.test_time_settings():
+        print(f"error: model.refine {cfg.model.refine.test_time_settings()} are diagnostics (test-time inputs that read "
+              "lidar or labels); export takes the method's own NOC and boxes", file=sys.stderr)  # fmt: skip
+        return 2
     model = build_model(cfg.model)
     load_model_weights(model, ckpt["model"], args.checkpoint)
     model.eval()
@@ -80,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         import numpy as np
         import onnxruntime as ort
 
-        from monojsg.models.fake_batch import make_fake_batch
+        from monojsg.testing.fake_batch import make_fake_batch
 
         batch = make_fake_batch(args.batch_size, size[0], size[1], seed=0)
         with torch.no_grad():

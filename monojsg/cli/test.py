@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_device, add_overrides, add_progress
+
 HELP = "test a checkpoint: inference over the validation shards, then KITTI AP or the Waymo metrics"
 DESCRIPTION = """\
 mmdetection3d's `tools/test.py CONFIG CKPT` for monojsg: build CONFIG's model with the weights of
@@ -40,10 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out-dir", metavar="D", help="where results/, timing.json, metrics.json and eval.txt go "
                                                   "(default: CKPT's folder/test/<shard folder>)")  # fmt: skip
     p.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
-    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="override CONFIG values (dotted keys, YAML values), e.g. model.refine.top_k=50; repeatable")
+    add_overrides(p, "override CONFIG values (dotted keys, YAML values), e.g. model.refine.top_k=50")
     p.add_argument("--batch-size", type=int, default=1, help="images per forward pass")
-    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 … or auto (cuda when available)")
+    add_device(p)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: the config's train.threads, else "
                                                           "torch's default)")  # fmt: skip
     p.add_argument("--resume", action="store_true", help="keep result files already written, infer the other frames")
@@ -52,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle-iou", type=float, default=None,
                    help="Waymo: vehicle IoU threshold (default 0.7 with --mode 3d, 0.5 with let)")
     p.add_argument("--quiet", action="store_true", help="KITTI: print only the compact table, not the devkit's blocks")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    add_progress(p)
 
 
 def test_shards(cfg_val: str | None, shards: str | None, split: str | None) -> str:
@@ -79,13 +80,13 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from monojsg.cli.train import resolve_config_path
+    from monojsg.diagnostics.test_time import from_config
     from monojsg.evaluation.kitti import evaluate_kitti_shards
     from monojsg.evaluation.waymo import WaymoEvalConfig, evaluate_waymo, load_shards_and_results
     from monojsg.geometry import DataFormatError
     from monojsg.schema import Manifest, ShardError
     from monojsg.train.checkpoint import CheckpointError
-    from monojsg.train.config import ConfigError, load_config
+    from monojsg.train.config import ConfigError, load_config, resolve_config_path
     from monojsg.train.inference import infer_shards, load_inference_model
 
     def fail(msg: str) -> int:
@@ -105,10 +106,11 @@ def run(args: argparse.Namespace) -> int:
     results = out / "results"
     t0 = time.perf_counter()
     try:
-        net = load_inference_model(args.checkpoint, cfg=cfg, no_refine=args.no_refine, device=args.device)
+        net = load_inference_model(args.checkpoint, cfg=cfg, no_refine=args.no_refine, inputs_for=from_config,
+                                   device=args.device)
         timing = infer_shards(net, shards, results, batch_size=args.batch_size, resume=args.resume,
                               progress=not args.no_progress, timing_file=out / "timing.json")  # fmt: skip
-    except CheckpointError as exc:
+    except (CheckpointError, KeyError) as exc:
         return fail(str(exc))
     except (ShardError, FileNotFoundError, ValueError) as exc:
         return fail(f"{shards}: {exc}")

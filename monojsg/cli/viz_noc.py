@@ -102,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         if args.export_3d:
             written += export_frame_ply(rec, out, stem)
             written.append(export_frame_glb(rec, out, stem))
+    reader.close()
     if grid and sheet_cells:
         sheet = contact_sheet(sheet_cells, *grid, cell_width=SHEET_CELL_WIDTH, legend=SHEET_LEGEND)
         path = out / "noc_grid.png"

@@ -8,6 +8,7 @@ say where they come from otherwise.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 from monojsg.geometry import KITTI_CLASS_MEAN_HWL
 
@@ -161,7 +162,7 @@ class RefineConfig:
     loss_weight: float = 1.0
     #: NOC map of the cost volume: ``predicted`` (the NOC head; the method) or ``lidar`` — a
     #: DIAGNOSTIC that uses lidar at test time: the shard's lidar NOC where a lidar target exists, the
-    #: head's elsewhere (``monojsg.models.noc_source``; ``monojsg diagnose refine-curve``).
+    #: head's elsewhere (``monojsg.diagnostics.noc_source``; ``monojsg diagnose refine-curve``).
     noc_source: str = "predicted"
     #: diagnostic: Gaussian σ added to each NOC component of the cost volume's map.
     noc_noise: float = 0.0
@@ -169,8 +170,16 @@ class RefineConfig:
     noc_dropout: float = 0.0
     #: proposal geometry of the cost volume: ``predicted`` (the detector's dims, yaw, projected
     #: centre; the method) or ``gt`` — a DIAGNOSTIC that uses labels at test time: the matched GT's
-    #: (2D IoU ≥ ``iou_threshold``) (``monojsg.models.box_source``; ``monojsg diagnose refine-curve``).
+    #: (2D IoU ≥ ``iou_threshold``) (``monojsg.diagnostics.box_source``; ``monojsg diagnose refine-curve``).
     box_source: str = "predicted"
+
+    #: The keys above that ask for a test-time input of the diagnostics (``monojsg.models.refine_inputs``),
+    #: with the value of the method (the default).
+    TEST_TIME_KEYS: ClassVar[tuple[str, ...]] = ("noc_source", "noc_noise", "noc_dropout", "box_source")
+
+    def test_time_settings(self) -> dict[str, Any]:
+        """The test-time-input keys set away from the method's default (``{}`` for the method itself)."""
+        return {k: getattr(self, k) for k in self.TEST_TIME_KEYS if getattr(self, k) != getattr(type(self), k)}
 
 
 @dataclass

@@ -328,13 +328,13 @@ def read_shard_ground_truth(shards: str | os.PathLike, frame_ids: Iterable[str] 
     it gives on the label files; for Waymo the camera-frame boxes of ``monojsg preprocess waymo``."""
     from monojsg.schema import ShardReader
 
-    reader = ShardReader(shards, columns=SHARD_GT_COLUMNS)
     wanted = None if frame_ids is None else set(frame_ids)
     out: dict[str, KittiObjects] = {}
-    for i in range(len(reader)):
-        rec = reader[i]
-        if wanted is None or rec.frame_id in wanted:
-            out[rec.frame_id] = rec.objects()
+    with ShardReader(shards, columns=SHARD_GT_COLUMNS) as reader:
+        for i in range(len(reader)):
+            rec = reader[i]
+            if wanted is None or rec.frame_id in wanted:
+                out[rec.frame_id] = rec.objects()
     return out
 
 
