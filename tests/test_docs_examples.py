@@ -28,7 +28,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 LANGS = {"bash": "bash", "sh": "bash", "shell": "bash", "python": "python"}
-SKIP = re.compile(r"<!--\s*docs-test:\s*skip\s*\((?P<reason>[^)]+)\)\s*-->")
+SKIP = re.compile(r"<!--\s*docs-test:\s*skip\s*\((?P<reason>.+)\)\s*-->")
 #: ``--set`` overrides appended to every ``monojsg train`` and ``monojsg test`` of the examples: a small
 #: model at a small input (the same for both, so that the test's CONFIG fits the trained checkpoint) ...
 TINY_MODEL = ["model.heads.head_conv=32", "data.loader.input_size=[64,192]"]
