@@ -25,12 +25,20 @@ processes (multiprocessing pools, a local Ray instance; a remote Ray cluster get
 job's ``runtime_env``) use the same ones without any plumbing; an explicit ``storage_options``
 argument always wins.
 
-Atomicity. Local writes go to ``<name>.tmp``, are fsynced, renamed onto the final name, and the
-directory is fsynced, so a power cut never leaves a partial file under the final name. Object
+Atomicity. Local writes go to a temporary name unique to the write (``<name>.<tag><uuid>.tmp``),
+are fsynced, renamed onto the final name, and the directory is fsynced, so a power cut never leaves
+a partial file under the final name and two writers never share a temporary file. Object
 stores have no rename but a PUT is atomic: :func:`write_bytes` writes the final key directly and a
 reader never sees a partial object. Callers that stream (the shard writer) use
 :func:`open_output` on the final key for remote URIs and on a temporary name locally
 (:func:`is_local`), and commit a set of files by writing its manifest last.
+
+Conditional writes (the preprocessing lease, ``docs/engine.md``): :func:`put_if_absent` and
+:func:`put_if_match` create a file only if it does not exist / replace it only if it is still the
+version read. Locally ``O_CREAT|O_EXCL`` (atomic) and a version check before an atomic rename; on
+S3 a conditional PUT (``If-None-Match: *`` / ``If-Match: <ETag>``, through boto3 when installed:
+``pip install 'monojsg[s3]'``), atomic on the server; elsewhere (GCS, fsspec schemes, S3 without
+boto3) a best effort: check, write, read back (:func:`conditional_writes`).
 
 File systems are cached per process (keyed by scheme, bucket-free options), so workers that
 receive a URI string build one client each and reuse it.
@@ -38,9 +46,11 @@ receive a URI string build one client each and reuse it.
 
 from __future__ import annotations
 
+import errno as _errno
 import json
 import os
 import threading
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +83,11 @@ __all__ = [
     "stat",
     "write_bytes",
     "write_text",
+    "conditional_writes",
+    "put_if_absent",
+    "put_if_match",
+    "read_versioned",
+    "temp_name",
 ]
 
 #: Schemes pyarrow serves natively (no fsspec needed).
@@ -183,6 +198,7 @@ def default_options() -> dict[str, Any]:
 
 _cache: dict[tuple[str, str], pafs.FileSystem] = {}
 _cache_lock = threading.Lock()
+_clients: dict[str, Any] = {}  # boto3 S3 clients of the conditional writes, per options
 
 
 def _env_endpoint() -> str | None:
@@ -359,12 +375,19 @@ def fsync_dir(path: str | os.PathLike[str]) -> None:
         os.close(fd)
 
 
-def write_bytes(uri: str | os.PathLike[str], data: bytes, storage_options: dict[str, Any] | None = None) -> None:
-    """Write a whole file atomically: local ``tmp`` + fsync + rename + directory fsync; remote one PUT."""
+def temp_name(name: str, tag: str = "") -> str:
+    """A temporary file name for ``name`` unique to this write: ``<name>.<tag><uuid>.tmp``."""
+    return f"{name}.{tag}{uuid.uuid4().hex[:12]}.tmp"
+
+
+def write_bytes(uri: str | os.PathLike[str], data: bytes, storage_options: dict[str, Any] | None = None,
+                tmp_tag: str = "") -> None:
+    """Write a whole file atomically: local unique temporary (:func:`temp_name`, ``tmp_tag`` in it) + fsync +
+    rename + directory fsync; remote one PUT."""
     if is_local(uri):
         path = local_path(uri)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
+        tmp = path.with_name(temp_name(path.name, tmp_tag))
         try:
             with open(tmp, "wb") as f:
                 f.write(data)
@@ -410,3 +433,183 @@ def iter_chunks(uri: str | os.PathLike[str], chunk: int = 1 << 22, storage_optio
                 yield b
     except (OSError, pa.ArrowException) as exc:
         raise _wrap(uri, exc) from None
+
+
+# --- conditional writes ---------------------------------------------------------------------------
+
+
+def _boto3_client(uri: str, storage_options: dict[str, Any] | None):
+    """A boto3 S3 client configured like :func:`_s3` (endpoint, credentials, region), or None without boto3."""
+    try:
+        import boto3
+    except ImportError:
+        return None
+    opts = {_S3_ALIASES.get(k, k): v for k, v in (default_options() if storage_options is None else storage_options).items()}
+    endpoint = opts.get("endpoint_override") or _env_endpoint()
+    if endpoint and "://" not in endpoint:
+        endpoint = f"{opts.get('scheme', 'https')}://{endpoint}"
+    key = json.dumps(opts, sort_keys=True, default=str) + "|" + str(endpoint)
+    with _cache_lock:
+        client = _clients.get(key)
+        if client is None:
+            kw: dict[str, Any] = {"endpoint_url": endpoint or None,
+                                  "region_name": opts.get("region") or os.environ.get("AWS_REGION")
+                                  or os.environ.get("AWS_DEFAULT_REGION") or None}
+            for ours, theirs in (("access_key", "aws_access_key_id"), ("secret_key", "aws_secret_access_key"),
+                                 ("session_token", "aws_session_token")):
+                if opts.get(ours):
+                    kw[theirs] = opts[ours]
+            client = boto3.session.Session().client("s3", **kw)
+            _clients[key] = client
+    return client
+
+
+def conditional_writes(uri: str | os.PathLike[str]) -> str:
+    """How :func:`put_if_absent` / :func:`put_if_match` work at ``uri``: ``"atomic"`` or ``"best effort"``."""
+    scheme = _scheme(uri)
+    if scheme in ("", "file"):
+        return "atomic"
+    if scheme in _S3_SCHEMES:
+        try:
+            import boto3  # noqa: F401
+        except ImportError:
+            return "best effort"
+        return "atomic"
+    return "best effort"
+
+
+def _bucket_key(uri: str) -> tuple[str, str]:
+    parts = urlsplit(os.fspath(uri))
+    return parts.netloc, parts.path.lstrip("/")
+
+
+def _local_version(path: Path) -> str | None:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return f"{st.st_ino}:{st.st_mtime_ns}:{st.st_size}"
+
+
+def read_versioned(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> tuple[bytes, str] | None:
+    """``(bytes, version)`` of a file, or None when there is none; ``version`` is what :func:`put_if_match` takes
+    (an ETag on S3, inode + mtime + size locally, the bytes' hash elsewhere)."""
+    s = os.fspath(uri)
+    if is_local(s):
+        path = local_path(s)
+        try:
+            version = _local_version(path)
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise _wrap(s, exc) from None
+        return (data, version) if version is not None else None
+    if _scheme(s) in _S3_SCHEMES:
+        client = _boto3_client(s, storage_options)
+        if client is not None:
+            from botocore.exceptions import ClientError
+
+            bucket, key = _bucket_key(s)
+            try:
+                r = client.get_object(Bucket=bucket, Key=key)
+                return r["Body"].read(), r["ETag"]
+            except ClientError as exc:
+                if exc.response.get("Error", {}).get("Code") in ("NoSuchKey", "404"):
+                    return None
+                raise _wrap(s, exc) from None
+    import hashlib
+
+    try:
+        data = read_bytes(s, storage_options)
+    except StorageError as exc:
+        if exc.errno == 2:
+            return None
+        raise
+    return data, hashlib.sha256(data).hexdigest()
+
+
+def _s3_put(uri: str, data: bytes, storage_options: dict[str, Any] | None, **cond: str) -> str | None:
+    from botocore.exceptions import ClientError
+
+    client = _boto3_client(uri, storage_options)
+    bucket, key = _bucket_key(uri)
+    try:
+        return client.put_object(Bucket=bucket, Key=key, Body=data, **cond)["ETag"]
+    except ClientError as exc:
+        code = exc.response.get("Error", {}).get("Code")
+        status = exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode")
+        if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
+            return None
+        raise _wrap(uri, exc) from None
+
+
+def put_if_absent(uri: str | os.PathLike[str], data: bytes, storage_options: dict[str, Any] | None = None) -> str | None:
+    """Create ``uri`` with ``data`` only if it does not exist; its version, or None when it exists already.
+
+    Atomic locally (``O_CREAT|O_EXCL``) and on S3 with boto3 (``If-None-Match: *``); elsewhere a best
+    effort (see :func:`conditional_writes`).
+    """
+    s = os.fspath(uri)
+    if is_local(s):
+        path = local_path(s)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            return None
+        except OSError as exc:
+            raise _wrap(s, exc) from None
+        try:
+            os.write(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        fsync_dir(path.parent)
+        return _local_version(path)
+    if _scheme(s) in _S3_SCHEMES and _boto3_client(s, storage_options) is not None:
+        return _s3_put(s, data, storage_options, IfNoneMatch="*")
+    if stat(s, storage_options) is not None:
+        return None
+    write_bytes(s, data, storage_options)
+    got = read_versioned(s, storage_options)
+    return got[1] if got is not None and got[0] == data else None
+
+
+def put_if_match(uri: str | os.PathLike[str], data: bytes, version: str,
+                 storage_options: dict[str, Any] | None = None) -> str | None:
+    """Replace ``uri`` with ``data`` only if it is still at ``version`` (from :func:`read_versioned` or a put);
+    its new version, or None when it changed (or vanished) meanwhile.
+
+    On S3 with boto3 atomic (``If-Match``). Locally the version is checked, then the new bytes are
+    renamed over the file: atomic for readers, with a window of microseconds between check and
+    rename (``docs/engine.md``); elsewhere check, write, read back.
+    """
+    s = os.fspath(uri)
+    if is_local(s):
+        path = local_path(s)
+        tmp = path.with_name(temp_name(path.name, "cas-"))
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            if _local_version(path) != version:
+                tmp.unlink(missing_ok=True)
+                return None
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            if exc.errno == _errno.ENOENT:
+                return None
+            raise _wrap(s, exc) from None
+        fsync_dir(path.parent)
+        return _local_version(path)
+    if _scheme(s) in _S3_SCHEMES and _boto3_client(s, storage_options) is not None:
+        return _s3_put(s, data, storage_options, IfMatch=version)
+    got = read_versioned(s, storage_options)
+    if got is None or got[1] != version:
+        return None
+    write_bytes(s, data, storage_options)
+    got = read_versioned(s, storage_options)
+    return got[1] if got is not None and got[0] == data else None

@@ -5,7 +5,8 @@ Parquet key-value metadata; :func:`check_schema_version` refuses anything else. 
 columns are lists of fixed-size lists; :func:`table_to_records` flattens them row-major (flat lists
 of ``N·k`` values are accepted too).
 
-Next to the shards, ``manifest.json`` (:class:`Manifest`) records the schema version, the job's
+Next to the shards, one manifest per (dataset, split), ``manifest-<dataset>-<split>.json``
+(:class:`Manifest`, found by :func:`find_manifest`), records the schema version, the job's
 config, the code version, per shard its file, frame ids, row count and sha256, and the frames
 that were skipped with the reason.
 
@@ -34,9 +35,19 @@ from monojsg.schema.columns import (
     arrow_schema,
     object_fields,
 )
-from monojsg.schema.manifest import Manifest, ShardEntry
+from monojsg.schema.manifest import (
+    Manifest,
+    ManifestCorrupt,
+    ManifestNotFound,
+    ManifestUnreadable,
+    ShardEntry,
+    find_manifest,
+    list_manifests,
+    manifest_name,
+    safe_name,
+)
 from monojsg.schema.reader import ShardReader, check_schema_version, open_shard
-from monojsg.schema.writer import ShardWriter, sha256_file, write_shard
+from monojsg.schema.writer import SHARD_INFO_KEY, ShardWriter, read_shard_info, sha256_file, write_shard
 
 __all__ = [
     "COLUMNS",
@@ -49,17 +60,26 @@ __all__ = [
     "OBJECT_COLUMNS",
     "SCHEMA_VERSION",
     "SCHEMA_VERSION_KEY",
+    "SHARD_INFO_KEY",
     "FrameRecord",
     "Manifest",
+    "ManifestCorrupt",
+    "ManifestNotFound",
+    "ManifestUnreadable",
     "ShardEntry",
     "ShardError",
     "ShardReader",
     "ShardWriter",
     "arrow_schema",
     "check_schema_version",
+    "find_manifest",
+    "list_manifests",
+    "manifest_name",
+    "safe_name",
     "mask_to_rle",
     "object_fields",
     "open_shard",
+    "read_shard_info",
     "records_to_table",
     "rle_area",
     "rle_to_mask",

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
+import uuid
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,6 +15,11 @@ import pyarrow.parquet as pq
 from monojsg import storage
 from monojsg.schema.codec import records_to_table
 from monojsg.schema.columns import COLUMNS, DEFAULT_ROW_GROUP_FRAMES, FrameRecord, ShardError, arrow_schema
+
+#: Parquet key-value metadata key of what a shard says about itself (JSON): what the job passed
+#: (its key, job id, fingerprint, skipped frames) plus ``data_sha256`` / ``data_bytes``, the sha256
+#: and length of every byte before the footer. A manifest can be rebuilt from these (``docs/engine.md``).
+SHARD_INFO_KEY = b"monojsg.shard"
 
 
 def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 22, storage_options: dict[str, Any] | None = None) -> str:
@@ -63,8 +70,8 @@ class ShardWriter:
     bounded by a row group whatever the shard size. ``path`` is a local path or an object-store URI
     (:mod:`monojsg.storage`):
 
-    - **local**: the file is written as ``path.tmp``, fsynced, renamed onto ``path`` by
-      :meth:`close`, and the directory fsynced;
+    - **local**: the file is written under a temporary name unique to this writer
+      (``path.<uuid>.tmp``), fsynced, renamed onto ``path`` by :meth:`close`, and the directory fsynced;
     - **object store** (no rename): the object is written under its final key by one (multipart)
       upload. Nothing trusts it until a manifest lists it with its checksum, which the job writes
       last; :meth:`abort` deletes the partial object.
@@ -72,6 +79,9 @@ class ShardWriter:
     :meth:`close` returns the sha256 of the final bytes, computed while they are written. Use as a
     context manager; leaving the block with an exception aborts. :func:`write_shard` is this
     writer applied to a list, so both give the same bytes.
+
+    ``info`` (JSON-able) is stored in the footer under :data:`SHARD_INFO_KEY`, with the data's
+    checksum added at :meth:`close` (:func:`read_shard_info` reads it back).
     """
 
     def __init__(
@@ -79,11 +89,13 @@ class ShardWriter:
         path: str | os.PathLike[str],
         row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES,
         storage_options: dict[str, Any] | None = None,
+        info: dict[str, Any] | None = None,
     ) -> None:
         self.uri = os.fspath(path)
         self.local = storage.is_local(self.uri)
         self.path = storage.local_path(self.uri) if self.local else None
-        self.tmp = self.path.with_name(self.path.name + ".tmp") if self.path is not None else None
+        self.tmp = self.path.with_name(f"{self.path.name}.{uuid.uuid4().hex[:12]}.tmp") if self.path is not None else None
+        self.info = info
         self.storage_options = storage_options
         self.row_group_frames = max(1, int(row_group_frames))
         self.num_rows = 0
@@ -133,7 +145,12 @@ class ShardWriter:
         if self._closed:
             raise ShardError(f"{self.uri}: writer already closed")
         self._flush()
-        self._open().close()  # a shard without frames is a valid 0-row file
+        writer = self._open()
+        if self.info is not None:
+            assert self._sink is not None
+            meta = {**self.info, "data_sha256": self._sink.sha.hexdigest(), "data_bytes": self._sink.pos}
+            writer.add_key_value_metadata({SHARD_INFO_KEY.decode(): json.dumps(meta, sort_keys=True)})
+        writer.close()  # a shard without frames is a valid 0-row file
         assert self._sink is not None
         digest = self._sink.sha.hexdigest()
         self.num_bytes = self._sink.pos
@@ -179,6 +196,23 @@ class ShardWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None and not self._closed:
             self.abort()
+
+
+def read_shard_info(pf: pq.ParquetFile, size: int) -> dict[str, Any] | None:
+    """What a shard says about itself (:data:`SHARD_INFO_KEY`), or None when it has nothing (older shards).
+
+    ``size`` is the file's length: ``data_bytes`` must equal the offset of its footer, so that the
+    data's checksum can be checked by reading ``data_bytes`` bytes.
+    """
+    raw = (pf.metadata.metadata or {}).get(SHARD_INFO_KEY)
+    if raw is None:
+        return None
+    try:
+        info = json.loads(raw)
+    except json.JSONDecodeError:
+        return None
+    footer = size - 8 - pf.metadata.serialized_size
+    return info if isinstance(info, dict) and info.get("data_bytes") == footer else None
 
 
 def write_shard(
