@@ -547,24 +547,29 @@ def _s3_put(uri: str, data: bytes, storage_options: dict[str, Any] | None, **con
 def put_if_absent(uri: str | os.PathLike[str], data: bytes, storage_options: dict[str, Any] | None = None) -> str | None:
     """Create ``uri`` with ``data`` only if it does not exist; its version, or None when it exists already.
 
-    Atomic locally (``O_CREAT|O_EXCL``) and on S3 with boto3 (``If-None-Match: *``); elsewhere a best
+    Atomic locally (the complete bytes under a unique temporary name, then ``link``, which fails
+    like ``O_CREAT|O_EXCL`` when the name exists) and on S3 with boto3 (``If-None-Match: *``); elsewhere a best
     effort (see :func:`conditional_writes`).
     """
     s = os.fspath(uri)
     if is_local(s):
         path = local_path(s)
         path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        tmp = path.with_name(temp_name(path.name, "new-"))
+        try:  # the complete bytes under a unique name, then one atomic link (O_EXCL semantics)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                os.write(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.link(tmp, path)
         except FileExistsError:
             return None
         except OSError as exc:
             raise _wrap(s, exc) from None
-        try:
-            os.write(fd, data)
-            os.fsync(fd)
         finally:
-            os.close(fd)
+            tmp.unlink(missing_ok=True)
         fsync_dir(path.parent)
         return _local_version(path)
     if _scheme(s) in _S3_SCHEMES and _boto3_client(s, storage_options) is not None:

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.engine_options import INTERRUPTED, add_engine_arguments, engine_kwargs
+
 HELP = "turn a KITTI object-detection tree into Parquet shards (images, labels, NOC targets, visible masks)"
 DESCRIPTION = (
     "One-time job. For every frame: the original image bytes, P2 and lidar->camera, every label (DontCare "
     "kept), the visible mask of each object (filled projection of its 3D box minus nearer objects, as COCO "
     "RLE) and its NOC samples (z-buffered lidar points inside the box enlarged by --box-margin, ground band "
-    "excluded). Output: <out-dir>/kitti-<split>-NNNNN.parquet and manifest.json (schema version, config, "
-    "checksums, fingerprints, skipped frames). The output is the same whatever --workers and --backend; a dead "
+    "excluded). Output: <out-dir>/kitti-<split>-NNNNN-<job id>.parquet and manifest-kitti-<split>.json (schema "
+    "version, config, checksums, fingerprints, skipped frames); other splits in the same folder are left alone, and "
+    "the previous dataset stays readable until the new one is committed. The output is the same whatever --workers and --backend; a dead "
     "worker's shard is retried; --resume reuses the shards whose fingerprint (config, code, input files) still "
     "matches. Jobs: docs/preprocessing.md; schema: docs/schema.md; geometry: docs/geometry.md."
 )
@@ -22,7 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--root-path", required=True,
                    help="folder that holds training/ and testing/ (the object/ nesting is accepted too)")
-    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
+    p.add_argument("--out-dir", required=True,
+                   help="output folder (or URI) for the shards and the split's manifest; any number of splits and "
+                        "datasets may share one")
     p.add_argument("--split", default=None,
                    help="train | val | trainval | test, or NAME for any <root>/ImageSets/NAME.txt (ids from "
                         "training/, or testing/ for names starting with 'test'), or a path to an id file; "
@@ -49,6 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="leave the optional lidar_xyz column null (smaller shards)")
     p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
                    help="bad input file: stop with a non-zero exit code, or record the frame as skipped and go on")
+    add_engine_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -83,13 +89,13 @@ def run(args: argparse.Namespace) -> int:
             backend=args.backend,
             ray_address=args.ray_address,
             max_retries=args.max_retries,
+            **engine_kwargs(args),
         )
     except (DataFormatError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
-              file=sys.stderr)
+        print(INTERRUPTED.format(out=args.out_dir), file=sys.stderr)
         return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

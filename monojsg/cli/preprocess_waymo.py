@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.engine_options import INTERRUPTED, add_engine_arguments, engine_kwargs
+
 HELP = "turn Waymo Open Dataset segments (v2 Parquet, or v1 TFRecord without TensorFlow) into Parquet shards"
 DESCRIPTION = (
-    "One-time job, one shard per segment (<out-dir>/waymo-<split>-<segment>.parquet + manifest.json), the same "
+    "One-time job, one shard per segment (<out-dir>/waymo-<split>-<segment>-<job id>.parquet + manifest-waymo-<split>.json), the same "
     "schema as KITTI. For every --frame-stride-th frame of each segment: the camera's JPEG bytes untouched, P2 "
     "from the intrinsics (the distortion is stored in its own column and ignored, as the paper and its peers "
     "do), lidar_to_cam (vehicle -> KITTI-style camera frame), the labelled vehicles / pedestrians / cyclists in "
@@ -25,7 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root-path", required=True,
                    help="v2: folder holding <split>/<component>/<segment>.parquet; v1: folder of *.tfrecord "
                         "segments (or of <split>/*.tfrecord)")
-    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
+    p.add_argument("--out-dir", required=True,
+                   help="output folder (or URI) for the shards and the split's manifest; any number of splits and "
+                        "datasets may share one")
     p.add_argument("--split", default="training", help="training | validation | testing")
     p.add_argument("--format", dest="fmt", choices=("v2", "v1"), default="v2", help="input format")
     p.add_argument("--frame-stride", type=int, default=1,
@@ -53,6 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="local processes, or one Ray task per segment (needs 'pip install monojsg[ray]')")
     p.add_argument("--ray-address", default=None,
                    help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
+    add_engine_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -99,13 +104,13 @@ def run(args: argparse.Namespace) -> int:
             max_retries=args.max_retries,
             segments=None if args.segments is None else [s for s in args.segments.split(",") if s],
             progress=not args.no_progress,
+            **engine_kwargs(args),
         )
     except (DataFormatError, JobError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
-              file=sys.stderr)
+        print(INTERRUPTED.format(out=args.out_dir), file=sys.stderr)
         return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

@@ -17,9 +17,12 @@ byte-identical; they differ only in where the runner runs:
   ``on_error="fail"``, a bug, Ctrl-C). The output folder must be reachable from every node: a
   shared file system, or an object-store URI.
 
-``run(tasks, runner, on_outcome, on_tick, poll)``: ``on_outcome(task, outcome)`` is called in this
-process as each task ends (it may raise :class:`~.tasks.JobError` to stop the job);
+``run(tasks, runner, on_outcome, on_tick, poll, on_dead)``: ``on_outcome(task, outcome)`` is called in
+this process as each task ends (it may raise :class:`~.tasks.JobError` to stop the job);
 ``on_tick(n)`` reports converted frames for progress; ``poll()`` is called regularly while waiting.
+A task whose worker died ``max_retries`` + 1 times raises :class:`~.tasks.JobError` naming it, or,
+when ``on_dead(task, cause, exit_code)`` is given (``--on-error skip``), is handed to it and the job
+goes on with the other tasks (the job records the task's frames as skipped, cause ``worker``).
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ POLL_S = 0.2
 STOP_GRACE_S = 3.0
 
 OnOutcome = Callable[[ShardTask, TaskOutcome], None]
+#: ``(task, cause, exit code or None)`` of a task that killed its worker on every attempt.
+OnDead = Callable[[ShardTask, str, "int | None"], None]
 
 
 def _noop(*_a: Any) -> None:
@@ -122,7 +127,8 @@ class InProcessExecutor:
         return None
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:  # a task that kills this process ends the job
         with blas_threads(1):
             for task in tasks:
                 try:
@@ -183,6 +189,7 @@ class LocalExecutor:
         self.log = log or (lambda m: print(m, file=sys.stderr))
         self.ctx = mp.get_context("spawn")  # no fork: the parent may hold pyarrow / BLAS threads
         self.retries: list[str] = []
+        self.on_dead: OnDead | None = None
 
     def start(self) -> None:
         return None  # workers start with the first tasks
@@ -210,7 +217,9 @@ class LocalExecutor:
         return _Worker(proc, parent)
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:
+        self.on_dead = on_dead
         queue = deque(range(len(tasks)))
         attempts = [0] * len(tasks)
         pool: list[_Worker] = []
@@ -274,8 +283,12 @@ class LocalExecutor:
         if w.ticks:
             on_tick(-w.ticks)  # its frames will be converted again
         if attempts[i] > self.max_retries:
-            raise JobError(f"{task.label}: {cause} (pid {w.proc.pid}); gave up after {attempts[i]} attempt(s) "
-                           f"(--max-retries {self.max_retries})")
+            msg = (f"{task.label}: {cause} (pid {w.proc.pid}); gave up after {attempts[i]} attempt(s) "
+                   f"(--max-retries {self.max_retries})")
+            if self.on_dead is None:
+                raise JobError(msg)
+            self.on_dead(task, msg, w.proc.exitcode)
+            return
         msg = f"warning: {task.label}: {cause} (pid {w.proc.pid}); retrying ({attempts[i]}/{self.max_retries})"
         self.retries.append(msg)
         self.log(msg)
@@ -357,7 +370,8 @@ class RayExecutor:
             self._owned = False
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:
         import ray
         from ray import exceptions as rex
 
@@ -376,9 +390,13 @@ class RayExecutor:
                         raise JobError(f"{task.label}: internal error in a Ray worker: {exc}") from None
                     except (rex.WorkerCrashedError, rex.OutOfMemoryError, rex.NodeDiedError, rex.ObjectLostError,
                             rex.RayError) as exc:
-                        raise JobError(f"{task.label}: Ray worker died ({type(exc).__name__}: "
-                                       f"{str(exc).splitlines()[0] if str(exc) else ''}); gave up after "
-                                       f"{self.max_retries + 1} attempt(s) (--max-retries {self.max_retries})") from None
+                        msg = (f"{task.label}: Ray worker died ({type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0] if str(exc) else ''}); gave up after "
+                               f"{self.max_retries + 1} attempt(s) (--max-retries {self.max_retries})")
+                        if on_dead is None:
+                            raise JobError(msg) from None
+                        on_dead(task, msg, None)
+                        continue
                     on_tick(outcome.frames + len(outcome.skipped))
                     on_outcome(task, outcome)
                 poll()

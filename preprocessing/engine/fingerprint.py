@@ -1,21 +1,37 @@
 """Fingerprints: when may a shard of an earlier run be reused?
 
-A shard's fingerprint is a dict of four digests, stored in its manifest entry::
+A shard's fingerprint is a dict of digests, stored in its manifest entry (and in its own footer)::
 
-    {"config": sha256(job config), "code": sha256(source of the modules that shape the output),
-     "schema_version": 1, "inputs": sha256(size and mtime of every input file of the shard)}
+    {"config": sha256(job config), "code": sha256(source of CODE_MODULES),
+     "libraries": {"numpy": "2.4.6", "pyarrow": "26.0.1", "opencv-python-headless": "5.1.0.95"},
+     "schema_version": 1,
+     "inputs": sha256(path relative to the input root, size and mtime of every input file),
+     "inputs_content": sha256(relative path and bytes of every input file)   # --fingerprint content only}
 
-A shard is reused only when its whole fingerprint is equal (and its file is still the one the
-manifest lists): changing ``--box-margin`` changes ``config`` (every shard is redone); editing a
-file of :data:`CODE_PACKAGES` changes ``code`` (every shard is redone); touching one input file
-changes that shard's ``inputs`` only. Sizes and mtimes come from :func:`monojsg.storage.stat`, so
-the same code serves local trees and object stores (where ``mtime`` is the object's last
-modification).
+A shard is reused only when its fingerprint is equal (and its file is still the one the manifest
+lists): changing ``--box-margin`` changes ``config``; editing a module of :data:`CODE_MODULES`
+changes ``code``; a new numpy, pyarrow or OpenCV changes ``libraries`` (every shard is redone);
+touching one input file changes that shard's ``inputs`` only.
+
+**Location-free.** Inputs are named by their path relative to the job's input root (KITTI:
+``--root-path``; Waymo: ``<split>/<component>/<segment>.parquet``, i.e. the segment and the
+component), so a tree copied or synced elsewhere keeps its fingerprints as long as sizes and
+mtimes are kept (``cp -a``, ``rsync -a``). Sizes and mtimes come from
+:func:`monojsg.storage.stat` (an object store's mtime is the object's last modification, which a
+copy changes; pyarrow does not expose ETags). For trees whose mtimes are not preserved,
+``--fingerprint content`` hashes the bytes instead (``inputs_content``), which is what is compared
+when both runs have it.
+
+**Code.** :data:`CODE_MODULES` lists the modules whose source shapes the shards' bytes; the engine's
+machinery, which decides only where and when they are written, is :data:`MACHINERY_MODULES`.
+``tests/test_fingerprint.py`` walks the imports of the converters and fails when a module they
+import is in neither list.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import importlib.util
 import json
 from collections.abc import Sequence
@@ -26,38 +42,99 @@ from typing import Any
 from monojsg import storage
 from monojsg.schema import SCHEMA_VERSION
 
-#: Packages whose source shapes the shards: a change to any of their ``.py`` files rebuilds every shard.
-CODE_PACKAGES = ("monojsg.preprocessing", "monojsg.geometry", "monojsg.schema")
-#: Parallel ``stat`` requests for remote inputs (one HEAD each on an object store).
+#: Modules whose source shapes the shards' bytes: a change to any of them rebuilds every shard.
+CODE_MODULES = (
+    "monojsg.geometry._backend",
+    "monojsg.geometry.boxes",
+    "monojsg.geometry.calibration",
+    "monojsg.geometry.errors",
+    "monojsg.geometry.flip",
+    "monojsg.geometry.kitti",
+    "monojsg.geometry.transforms",
+    "monojsg.geometry.waymo",
+    "monojsg.preprocessing.engine.tasks",
+    "monojsg.preprocessing.kitti.pipeline",
+    "monojsg.preprocessing.noc",
+    "monojsg.preprocessing.waymo.frame",
+    "monojsg.preprocessing.waymo.job",
+    "monojsg.preprocessing.waymo.protobuf",
+    "monojsg.preprocessing.waymo.range_image",
+    "monojsg.preprocessing.waymo.tfrecord",
+    "monojsg.preprocessing.waymo.v1",
+    "monojsg.preprocessing.waymo.v2",
+    "monojsg.schema.codec",
+    "monojsg.schema.columns",
+    "monojsg.schema.writer",
+)
+#: Modules the converters import that do not shape the bytes: where and when shards are written,
+#: the manifest, I/O, the version string.
+MACHINERY_MODULES = (
+    "monojsg",
+    "monojsg.preprocessing.engine.commit",
+    "monojsg.preprocessing.engine.executors",
+    "monojsg.preprocessing.engine.fingerprint",
+    "monojsg.preprocessing.engine.job",
+    "monojsg.preprocessing.engine.lease",
+    "monojsg.schema.manifest",
+    "monojsg.storage",
+)
+#: Distributions whose version shapes the output (numpy's arithmetic, pyarrow's Parquet encoder,
+#: OpenCV's codecs).
+LIBRARIES = ("numpy", "pyarrow", "opencv-python-headless")
+#: Parallel ``stat`` / read requests for remote inputs (one HEAD or GET each on an object store).
 REMOTE_STAT_THREADS = 32
+FINGERPRINT_MODES = ("stat", "content")
 
 
-def package_dirs(packages: Sequence[str] = CODE_PACKAGES) -> list[Path]:
-    """The source folders of ``packages`` (as imported)."""
+def module_files(modules: Sequence[str] = CODE_MODULES) -> list[tuple[str, Path]]:
+    """``(module, source file)`` of each module (as imported)."""
     out = []
-    for name in packages:
+    for name in modules:
         spec = importlib.util.find_spec(name)
-        if spec is None or not spec.submodule_search_locations:
-            raise ImportError(f"{name}: not a package")
-        out.extend(Path(p) for p in spec.submodule_search_locations)
+        if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+            raise ImportError(f"{name}: no Python source found")
+        out.append((name, Path(spec.origin)))
     return out
 
 
-def code_digest(dirs: Sequence[str | Path] | None = None) -> str:
-    """sha256 over the relative path and bytes of every ``.py`` file under ``dirs`` (default: :func:`package_dirs`)."""
+def code_digest(files: Sequence[tuple[str, Path]] | None = None) -> str:
+    """sha256 over the name and bytes of each module of :data:`CODE_MODULES` (default: :func:`module_files`)."""
     h = hashlib.sha256()
-    for d in (package_dirs() if dirs is None else [Path(x) for x in dirs]):
-        for p in sorted(d.rglob("*.py")):
-            if "__pycache__" in p.parts:
-                continue
-            h.update(f"{d.name}/{p.relative_to(d).as_posix()}\0".encode())
-            h.update(p.read_bytes())
-            h.update(b"\0")
+    for name, path in (module_files() if files is None else files):
+        h.update(f"{name}\0".encode())
+        h.update(Path(path).read_bytes())
+        h.update(b"\0")
     return h.hexdigest()
+
+
+def library_versions() -> dict[str, str]:
+    """Installed versions of :data:`LIBRARIES` (``"absent"`` for one that is not installed)."""
+    out = {}
+    for dist in LIBRARIES:
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
 
 
 def config_digest(config: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def relative_name(uri: str, root: str | None) -> str:
+    """``uri`` relative to ``root`` (with ``/``), or ``uri`` itself when it is not under it."""
+    if not root:
+        return uri
+    base = storage.join(root, "x")[:-1]  # root with its separator, in the form join gives
+    return uri[len(base):].replace("\\", "/") if uri.startswith(base) else uri
+
+
+def _pool_map(fn, uris: list[str]) -> list:
+    if any(not storage.is_local(u) for u in uris):
+        with ThreadPoolExecutor(REMOTE_STAT_THREADS) as pool:
+            return list(pool.map(fn, uris))
+    return [fn(u) for u in uris]
 
 
 def stat_inputs(uris: Sequence[str]) -> dict[str, tuple[int, int] | None]:
@@ -68,22 +145,44 @@ def stat_inputs(uris: Sequence[str]) -> dict[str, tuple[int, int] | None]:
         st = storage.stat(u)
         return None if st is None else (st.size, st.mtime_ns)
 
-    if any(not storage.is_local(u) for u in uniq):
-        with ThreadPoolExecutor(REMOTE_STAT_THREADS) as pool:
-            return dict(zip(uniq, pool.map(one, uniq)))
-    return {u: one(u) for u in uniq}
+    return dict(zip(uniq, _pool_map(one, uniq)))
 
 
-def inputs_digest(uris: Sequence[str], stats: dict[str, tuple[int, int] | None]) -> str:
+def hash_inputs(uris: Sequence[str]) -> dict[str, str | None]:
+    """``uri -> sha256 of its bytes`` (None for a missing file): ``--fingerprint content``."""
+    uniq = list(dict.fromkeys(uris))
+
+    def one(u: str):
+        h = hashlib.sha256()
+        try:
+            for b in storage.iter_chunks(u):
+                h.update(b)
+        except storage.StorageError as exc:
+            if exc.errno == 2:
+                return None
+            raise
+        return h.hexdigest()
+
+    return dict(zip(uniq, _pool_map(one, uniq)))
+
+
+def inputs_digest(uris: Sequence[str], values: dict[str, Any], root: str | None = None) -> str:
+    """sha256 over each input's path relative to ``root`` and its value (``(size, mtime)`` or a content hash)."""
     h = hashlib.sha256()
     for u in uris:
-        st = stats.get(u)
-        h.update(f"{u}\0{'-' if st is None else f'{st[0]}:{st[1]}'}\n".encode())
+        v = values.get(u)
+        text = "-" if v is None else (f"{v[0]}:{v[1]}" if isinstance(v, tuple) else str(v))
+        h.update(f"{relative_name(u, root)}\0{text}\n".encode())
     return h.hexdigest()
 
 
-def fingerprint(config_hash: str, code_hash: str, inputs_hash: str) -> dict[str, Any]:
-    return {"config": config_hash, "code": code_hash, "schema_version": SCHEMA_VERSION, "inputs": inputs_hash}
+def fingerprint(config_hash: str, code_hash: str, inputs_hash: str, content_hash: str | None = None,
+                libraries: dict[str, str] | None = None) -> dict[str, Any]:
+    out = {"config": config_hash, "code": code_hash, "libraries": dict(libraries or library_versions()),
+           "schema_version": SCHEMA_VERSION, "inputs": inputs_hash}
+    if content_hash is not None:
+        out["inputs_content"] = content_hash
+    return out
 
 
 def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -101,7 +200,15 @@ def why_different(old: dict[str, Any] | None, new: dict[str, Any]) -> str | None
     if old.get("config") != new["config"]:
         return "config changed"
     if old.get("code") != new["code"]:
-        return "code changed (preprocessing, geometry or schema source)"
+        return "code changed (the source of the modules that shape the shards)"
+    if old.get("libraries") != new["libraries"]:
+        was, now = old.get("libraries") or {}, new["libraries"]
+        diff = [f"{k} {was.get(k, '<unknown>')} -> {now.get(k)}" for k in sorted(now) if was.get(k) != now.get(k)]
+        return f"library versions changed ({', '.join(diff) or 'recorded by an older monojsg'})"
+    if "inputs_content" in old and "inputs_content" in new:
+        if old["inputs_content"] != new["inputs_content"]:
+            return "input files changed (content)"
+        return None
     if old.get("inputs") != new["inputs"]:
         return "input files changed (size or mtime)"
     return None

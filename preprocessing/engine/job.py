@@ -1,29 +1,31 @@
-"""``run_job``: plan → fingerprints → resume decisions → executor → manifest commits, for every dataset.
+"""``run_job``: lease → previous state → plan → fingerprints → resume decisions → executor → commit, for every dataset.
 
 Used by ``monojsg preprocess kitti`` (one task per block of frames) and ``preprocess waymo`` (one
 task per segment)::
 
     tasks = plan_frame_shards(frame_ids, 128, "kitti-train", process_frame, inputs_of)
-    result = run_job(out_dir, tasks, dataset="kitti", split="train", config={...}, prefix="kitti-train-",
-                     workers=4, resume=True, on_error="skip")
-    result.finish(summary)    # the final manifest, with the summary
+    result = run_job(out_dir, tasks, dataset="kitti", split="train", config={...}, input_root=root,
+                     workers=4, resume=True, on_error="skip", summarize=make_summary)
 
 Guarantees:
 
 - **Determinism.** A shard is converted and written by one worker from its task alone, so the
   same input gives byte-identical shards whatever the executor and the number of workers.
-- **Commit protocol.** ``manifest.json`` is the commit point (:mod:`.commit`): a killed job leaves
-  only complete, listed shards; files of this job that the manifest does not list are deleted.
+- **Commit protocol** (:mod:`.commit`, ``docs/engine.md``): one lease per (dataset, split)
+  (:mod:`.lease`); every shard is written under a new name (``<key stem>-<job id>.parquet``);
+  the manifest is rewritten once, atomically, at the end; the files it supersedes are deleted
+  after that. A failed or killed job leaves the previous dataset readable and intact and its own
+  finished shards in a journal that ``--resume`` reuses.
 - **Resume by fingerprint** (:mod:`.fingerprint`): with ``resume=True`` a shard is reused only
-  when its fingerprint (config, code, schema version, its inputs' sizes and mtimes) equals the
-  recorded one, its planned frames are the recorded frames plus the skipped ones, and its file is
-  the one written (its size always, its sha256 too for a local folder — on an object store that
-  would download every shard, and a listed key is never rewritten by a later run, see :mod:`.commit`). What is reused and why the rest is redone is
-  logged and returned.
+  when its fingerprint (config, code, libraries, schema version, its inputs by relative path)
+  equals the recorded one, no frame of it was skipped for a retried cause (``io``, ``worker``), its
+  planned frames are the recorded frames plus the skipped ones, and its file is the one written
+  (its size always, its sha256 too for a local folder). What is reused and why the rest is redone
+  is logged and returned.
 - **Errors.** ``on_error="fail"``: the first bad frame stops the job with a :class:`JobError`
   naming the file (and line); ``"skip"``: the frame is recorded under ``skipped`` (frame id, file,
-  line, reason, shard) and the job goes on. A task whose frames are all skipped writes no file.
-  Dead workers: see :mod:`.executors`.
+  line, reason, cause, shard) and the job goes on; a task that killed its worker on every attempt
+  is recorded too (cause ``worker``). A task whose frames are all skipped writes no file.
 - **Accounting.** Frames converted, skipped and reused are counted apart; frames/s counts
   converted frames only.
 """
@@ -33,9 +35,10 @@ from __future__ import annotations
 import os
 import sys
 import time
+import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -44,9 +47,10 @@ from monojsg import __version__, storage
 from monojsg.schema import DEFAULT_ROW_GROUP_FRAMES, SCHEMA_VERSION, Manifest, ShardEntry, sha256_file
 
 from . import fingerprint as fp
-from .commit import ManifestCommitter, read_manifest
+from .commit import Committer, Previous
 from .executors import make_executor
-from .tasks import ON_ERROR_CHOICES, JobError, ShardTask, TaskOutcome, TaskRunner
+from .lease import LEASE_EXPIRY_S, Lease
+from .tasks import ON_ERROR_CHOICES, RETRIED_CAUSES, SKIP_CAUSES, JobError, ShardTask, TaskOutcome, TaskRunner
 
 
 @dataclass
@@ -61,10 +65,11 @@ class JobResult:
     shards_written: int
     shards_empty: int  # tasks of this run whose frames were all skipped: no file
     shards_reused: int
+    job_id: str = ""
     reused: list[str] = field(default_factory=list)
-    redone: dict[str, str] = field(default_factory=dict)  # file -> why it was not reused
+    redone: dict[str, str] = field(default_factory=dict)  # task key -> why it was not reused
     skipped: list[dict[str, Any]] = field(default_factory=list)  # all skipped records of the manifest
-    deleted: list[str] = field(default_factory=list)  # stale files removed
+    deleted: list[str] = field(default_factory=list)  # files removed (stale temporaries, then superseded files)
     retries: list[str] = field(default_factory=list)
     executor: str = ""
     workers: int = 1
@@ -75,9 +80,9 @@ class JobResult:
     per_worker: dict[int, dict[str, float]] = field(default_factory=dict)  # pid -> frames, busy_s, peak_rss_mb
     read_bytes: int | None = None  # what the tasks read (None where the platform does not count it)
     counts: dict[str, int] = field(default_factory=dict)  # the sources' counters, summed over the tasks of this run
-    #: file -> (object classes, NOC counts) of the shards written in this run (see :func:`summarize_shards`)
+    #: task key -> (object classes, NOC counts) of the shards written in this run (see :func:`summarize_shards`)
     object_stats: dict[str, tuple[list[str], list[int]]] = field(default_factory=dict)
-    _committer: ManifestCommitter | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
 
     @property
     def frames_per_s(self) -> float | None:
@@ -94,37 +99,49 @@ class JobResult:
     def peak_rss_mb_per_worker(self) -> float | None:
         return max((w["peak_rss_mb"] for w in self.per_worker.values()), default=None)
 
-    def finish(self, summary: dict[str, Any]) -> Manifest:
-        """Write the final manifest with ``summary``."""
-        assert self._committer is not None
-        return self._committer.finish(summary)
+    @property
+    def skipped_by_cause(self) -> dict[str, int]:
+        """Skipped records of the manifest per cause (frames, or whole tasks)."""
+        c = Counter(s.get("cause", "data") for s in self.skipped)
+        return {k: int(c.get(k, 0)) for k in SKIP_CAUSES}
 
 
 def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _why_redo(task: ShardTask, want: dict[str, Any], old: Manifest | None, out_dir: str,
+def new_job_id() -> str:
+    """12 hex digits, unique per run: in the name of every file the run writes."""
+    return uuid.uuid4().hex[:12]
+
+
+def _why_redo(task: ShardTask, want: dict[str, Any], prev: Previous, out_dir: str,
               config: dict[str, Any]) -> tuple[str | None, ShardEntry | None, list[dict[str, Any]]]:
     """``(reason, old entry, old skipped records)``; reason None: reuse the shard."""
-    if old is None:
+    if prev.manifest is None and prev.journal is None:
         return "no previous manifest", None, []
-    entry = next((s for s in old.shards if s.file == task.file), None)
-    skipped = [s for s in old.skipped if s.get("shard") == task.file]
-    if entry is None and not skipped:
+    found = prev.entry(task.file)
+    if found is None:
         return "not in the previous manifest", None, []
+    entry, skipped, where = found
     have = entry.fingerprint if entry is not None else skipped[0].get("fingerprint")
     why = fp.why_different(have, want)
-    if why == "config changed":
-        why += " (" + "; ".join(fp.config_changes(old.config, config)) + ")"
+    old_config = prev.manifest.config if prev.manifest is not None and where == "manifest" else None
+    if why == "config changed" and old_config is not None:
+        why += " (" + "; ".join(fp.config_changes(old_config, config)) + ")"
     if why is not None:
         return why, None, []
+    retried = [s for s in skipped if s.get("cause") in RETRIED_CAUSES or "cause" not in s]
+    if retried:
+        causes = sorted({str(s.get("cause", "unrecorded")) for s in retried})
+        return (f"{len(retried)} of its frames were skipped for a cause that is retried ({', '.join(causes)})",
+                None, [])
     if task.frame_ids:
         done = [f for f in (entry.frame_ids if entry is not None else [])] + [s["frame_id"] for s in skipped]
         if sorted(done) != sorted(task.frame_ids):
             return "its planned frames changed", None, []
     if entry is not None:
-        uri = storage.join(out_dir, task.file)
+        uri = storage.join(out_dir, entry.file)
         st = storage.stat(uri)
         if st is None:
             return "its shard file is missing", None, []
@@ -148,6 +165,33 @@ def _resume_report(reused: list[str], reused_frames: int, redone: dict[str, str]
     return lines
 
 
+def _fingerprints(tasks: Sequence[ShardTask], config: dict[str, Any], input_root: str | None,
+                  mode: str) -> dict[str, dict[str, Any]]:
+    code_hash, config_hash, libs = fp.code_digest(), fp.config_digest(config), fp.library_versions()
+    uris = [u for t in tasks for u in t.inputs]
+    stats = fp.stat_inputs(uris)
+    content = fp.hash_inputs(uris) if mode == "content" else None
+    return {t.file: fp.fingerprint(config_hash, code_hash, fp.inputs_digest(t.inputs, stats, input_root),
+                                   None if content is None else fp.inputs_digest(t.inputs, content, input_root), libs)
+            for t in tasks}
+
+
+def _worker_skips(task: ShardTask, cause: str, exit_code: int | None, fingerprint: dict[str, Any]) -> TaskOutcome:
+    """The outcome of a task that killed its worker on every attempt: its frames skipped, cause ``worker``."""
+    base = {"file": None, "line": None, "reason": cause, "cause": "worker", "exit_code": exit_code,
+            "shard": task.file}
+    segment = getattr(task.source, "segment", None)
+    if segment is not None:
+        base["segment"] = segment
+    if task.frame_ids:
+        skipped = [{"frame_id": f, **base} for f in task.frame_ids]
+    else:
+        skipped = [{"frame_id": None, **base}]
+    for s in skipped:
+        s["fingerprint"] = fingerprint
+    return TaskOutcome(task.file, None, skipped, pid=os.getpid())
+
+
 def run_job(
     out_dir: str | os.PathLike[str],
     tasks: Sequence[ShardTask],
@@ -155,7 +199,7 @@ def run_job(
     dataset: str,
     split: str,
     config: dict[str, Any],
-    prefix: str,
+    input_root: str | None = None,
     workers: int = 1,
     backend: str = "local",
     ray_address: str | None = None,
@@ -166,36 +210,52 @@ def run_job(
     desc: str | None = None,
     code_version: str = __version__,
     row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES,
+    partial: bool = False,
+    fingerprint_mode: str = "stat",
+    break_lease: bool = False,
+    rebuild_manifest: bool = False,
+    lease_expiry_s: float = LEASE_EXPIRY_S,
+    summarize: Callable[[JobResult], dict[str, Any]] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> JobResult:
-    """Run ``tasks`` into shards + ``manifest.json`` under ``out_dir`` (see the module docstring).
+    """Run ``tasks`` into shards + ``manifest-<dataset>-<split>.json`` under ``out_dir`` (see the module docstring).
 
     Args:
         out_dir: output folder or URI (every operation on it goes through :mod:`monojsg.storage`).
-        tasks: the plan (output order), e.g. from :func:`~.tasks.plan_frame_shards`.
+        tasks: the plan (output order), e.g. from :func:`~.tasks.plan_frame_shards`; ``task.file`` is its key.
         dataset, split, config: written to the manifest; ``config`` (JSON-able) is part of every
             shard's fingerprint.
-        prefix: file-name prefix of this job's shards (stale ones with it are deleted).
+        input_root: inputs are fingerprinted by their path relative to it (a moved tree is reused).
         workers: ``1`` runs in this process; more: worker processes (``local``) or the CPUs of a
             local Ray instance (``ray`` without ``ray_address``).
         backend: ``"local"`` or ``"ray"``.
         max_retries: retries of a task whose worker died.
         resume: reuse the shards whose fingerprint matches; log what is reused and why the rest is redone.
         on_error: ``"fail"`` or ``"skip"``.
+        partial: the plan is a subset of the split (``--segments``): the previous manifest's other
+            entries are kept (its config must equal ``config``).
+        fingerprint_mode: ``"stat"`` (size + mtime) or ``"content"`` (sha256 of the bytes, too).
+        break_lease: take the lease even from a live holder.
+        rebuild_manifest: a corrupt previous manifest is rebuilt from the shards' footers (else refused).
+        summarize: ``JobResult -> summary`` stored in the manifest (default :func:`job_summary`).
         log: where messages go (default: stderr).
     Returns:
-        :class:`JobResult`; ``times`` holds ``plan_s`` (fingerprints, resume checks, clean-up),
-        ``startup_s`` (executor start), ``first_frame_s`` (from the start of the run to the first
-        converted frame), ``run_s``, the workers' summed ``convert_s`` (the source: reading and
-        converting frames) / ``write_s`` (validating, encoding, compressing and writing row groups) /
-        ``close_s`` (the last row group, fsync, rename) and the parent's ``commit_s`` (manifest
-        rewrites, ``commits`` of them).
+        :class:`JobResult`; ``times`` holds ``plan_s`` (lease, previous state, fingerprints, resume
+        checks, clean-up), ``startup_s`` (executor start), ``first_frame_s`` (from the start of the run
+        to the first converted frame), ``run_s``, the workers' summed ``convert_s`` (the source:
+        reading and converting frames) / ``write_s`` (validating, encoding, compressing and writing row
+        groups) / ``close_s`` (the last row group, fsync, rename) and the parent's ``commit_s``
+        (journal rewrites and the final commit, ``commits`` of them).
     Raises:
-        JobError: bad input with ``on_error="fail"`` (``file:line: reason``), a dead worker after
-        its retries, or a bug; shards finished before stay committed.
+        JobError: the lease is held (:class:`~.lease.LeaseHeld`) or was lost, the previous state is
+        unreadable or corrupt (:class:`~.commit.PreviousStateError`), bad input with ``on_error="fail"``
+        (``file:line: reason``), a dead worker after its retries, or a bug. In every case the
+        committed dataset is left as it was; the shards finished before are in the journal.
     """
     if on_error not in ON_ERROR_CHOICES:
         raise ValueError(f"on_error must be one of {ON_ERROR_CHOICES}, got {on_error!r}")
+    if fingerprint_mode not in fp.FINGERPRINT_MODES:
+        raise ValueError(f"fingerprint_mode must be one of {fp.FINGERPRINT_MODES}, got {fingerprint_mode!r}")
     log = log or _stderr
     workers = max(1, int(workers))
     out = os.fspath(out_dir)
@@ -206,124 +266,148 @@ def run_job(
     cpu0 = time.process_time()
     storage.makedirs(out)
     config = dict(config)
-
-    # fingerprints
-    code_hash, config_hash = fp.code_digest(), fp.config_digest(config)
-    stats = fp.stat_inputs([u for t in tasks for u in t.inputs])
-    want = {t.file: fp.fingerprint(config_hash, code_hash, fp.inputs_digest(t.inputs, stats)) for t in tasks}
-
-    old = read_manifest(out)
-    committer = ManifestCommitter(out, dataset, split, config, code_version, files, prefix)
-    reused, redone, reused_frames = [], {}, 0
-    for t in tasks:
-        if not resume:
-            continue
-        why, entry, skipped = _why_redo(t, want[t.file], old, out, config)
-        if why is None:
-            committer.add(t.file, entry, skipped, commit=False)
-            reused.append(t.file)
-            reused_frames += entry.num_rows if entry is not None else 0
-        else:
-            redone[t.file] = why
-    if resume:
-        for line in _resume_report(reused, reused_frames, redone):
-            log(line)
-    deleted = committer.begin(old)
-    reused_set = set(reused)
-    todo = [t for t in tasks if t.file not in reused_set]
-    plan_s = time.perf_counter() - t0
-
-    res = JobResult(manifest=committer.manifest, frames_converted=0, frames_skipped=0, frames_reused=reused_frames,
-                    tasks_skipped=0, shards_written=0, shards_empty=0, shards_reused=len(reused), reused=reused,
-                    redone=redone, deleted=deleted, workers=workers, _committer=committer)
-    sums = Counter()
-    known = all(t.num_frames > 0 for t in todo)
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(t.num_frames for t in todo) if known else len(todo), unit="frame" if known else "task",
-                   desc=desc or f"{dataset} {split}", dynamic_ncols=True, smoothing=0.05)
-    t_run = time.perf_counter()
-    first_frame = [None]
-
-    def on_tick(n: int) -> None:
-        if first_frame[0] is None:
-            first_frame[0] = time.perf_counter() - t_run
-        if bar is not None and known:
-            bar.update(n)
-
-    def on_outcome(task: ShardTask, o: TaskOutcome) -> None:
-        if o.failure is not None:
-            raise JobError(o.failure)
-        if first_frame[0] is None and o.frames:
-            first_frame[0] = time.perf_counter() - t_run
-        if o.entry is not None:
-            o.entry.fingerprint = want[task.file]
-            res.shards_written += 1
-            res.object_stats[task.file] = (o.object_classes, o.object_num_noc)
-        else:
-            res.shards_empty += 1
-            for s in o.skipped:  # an empty shard's record is its skipped frames: they carry the fingerprint
-                s["fingerprint"] = want[task.file]
-        res.frames_converted += o.frames
-        res.frames_skipped += sum(1 for s in o.skipped if s.get("frame_id") is not None)
-        res.tasks_skipped += sum(1 for s in o.skipped if s.get("frame_id") is None)
-        for k, v in o.times.items():
-            sums[k] += v
-        for k, v in o.counts.items():
-            res.counts[k] = res.counts.get(k, 0) + int(v)
-        if o.read_bytes is not None:
-            res.read_bytes = (res.read_bytes or 0) + o.read_bytes
-        w = res.per_worker.setdefault(o.pid, {"frames": 0, "busy_s": 0.0, "peak_rss_mb": 0.0})
-        w["frames"] += o.frames
-        w["busy_s"] += sum(o.times.get(k, 0.0) for k in ("convert_s", "write_s", "close_s"))
-        w["peak_rss_mb"] = max(w["peak_rss_mb"], o.peak_rss_mb)
-        committer.add(task.file, o.entry, o.skipped)
-        if bar is not None:
-            if not known:
-                bar.update(1)
-            bar.set_postfix(frames=res.frames_converted, skipped=res.frames_skipped + res.tasks_skipped, refresh=False)
-
-    executor = make_executor(backend, workers, max_retries, ray_address, log)
-    res.executor = executor.name
-    startup_s = 0.0
+    job_id = new_job_id()
+    committer = Committer(out, dataset, split, config, code_version, job_id, files, partial)
+    lease = Lease(committer.lease_uri, job_id, f"{dataset}/{split}", lease_expiry_s, log)
+    lease.acquire(break_lease)
+    res = JobResult(manifest=Manifest(dataset=dataset, split=split, config=config, code_version=code_version),
+                    frames_converted=0, frames_skipped=0, frames_reused=0, tasks_skipped=0, shards_written=0,
+                    shards_empty=0, shards_reused=0, job_id=job_id, workers=workers)
+    todo: list[ShardTask] = []
+    executor = None
+    committed = False
     try:
-        if todo:
-            ts = time.perf_counter()
-            executor.start()
-            startup_s = time.perf_counter() - ts
-            t_run = time.perf_counter()
-            executor.run(todo, TaskRunner(out, row_group_frames, on_error), on_outcome, on_tick,
-                         lambda: committer.flush(force=False))
-    finally:
-        if bar is not None:
-            bar.close()
-        # Shards cut short by an error or an interrupt: their temporary files, and a shard a worker
-        # completed after the parent stopped listening (its outcome never arrived, so the manifest
-        # does not list it). The workers have stopped by now, so nothing writes these names any more;
-        # one listing of the folder finds them, and the folder then holds exactly what the manifest
-        # lists. The manifest's own list decides (an interrupt can land between recording an outcome
-        # and the bookkeeping after it).
-        listed = set(committer.entries)  # what the flush below writes (manifest.shards lags behind it)
-        unfinished = {t.file for t in todo if t.file not in listed}
-        if unfinished:
-            for f in storage.list_files(out):
-                name = f.replace("\\", "/").rsplit("/", 1)[-1]
-                if name in unfinished or (name.endswith(".tmp") and name[: -len(".tmp")] in unfinished):
-                    storage.delete(f)
+        lease.start_heartbeat()
+        want = _fingerprints(tasks, config, input_root, fingerprint_mode)
+        tasks = [replace(t, fingerprint=want[t.file]) for t in tasks]
+        prev = committer.read_previous(rebuild_manifest, files)
+        if prev.rebuilt:
+            log(f"warning: {committer.manifest_uri} was corrupt: rebuilt from the footers of "
+                f"{len(prev.manifest.shards)} shard(s) (each checked against the checksum it records)")
+        if partial and prev.manifest is not None and prev.manifest.config != config:
+            raise JobError(f"{committer.manifest_uri}: was written with another config "
+                           f"({'; '.join(fp.config_changes(prev.manifest.config, config))}); converting a subset "
+                           "into it would mix configs — convert the whole split, or use its options")
+        reused: dict[str, tuple[ShardEntry | None, list[dict[str, Any]]]] = {}
+        for t in tasks:
+            if not resume:
+                continue
+            why, entry, skipped = _why_redo(t, want[t.file], prev, out, config)
+            if why is None:
+                reused[t.file] = (entry, skipped)
+                res.reused.append(t.file)
+                res.frames_reused += entry.num_rows if entry is not None else 0
+            else:
+                res.redone[t.file] = why
+        res.shards_reused = len(res.reused)
+        if resume:
+            for line in _resume_report(res.reused, res.frames_reused, res.redone):
+                log(line)
+        res.deleted = committer.remove_temporaries()
+        committer.start(reused)
+        todo = [t for t in tasks if t.file not in reused]
+        plan_s = time.perf_counter() - t0
+
+        sums: Counter[str] = Counter()
+        known = all(t.num_frames > 0 for t in todo)
+        bar = None
+        if progress and todo:
+            from tqdm import tqdm
+
+            bar = tqdm(total=sum(t.num_frames for t in todo) if known else len(todo), unit="frame" if known else "task",
+                       desc=desc or f"{dataset} {split}", dynamic_ncols=True, smoothing=0.05)
+        t_run = time.perf_counter()
+        first_frame = [None]
+
+        def on_tick(n: int) -> None:
+            if first_frame[0] is None:
+                first_frame[0] = time.perf_counter() - t_run
+            if bar is not None and known:
+                bar.update(n)
+
+        def on_outcome(task: ShardTask, o: TaskOutcome) -> None:
+            if o.failure is not None:
+                raise JobError(o.failure)
+            if lease.lost is not None:
+                lease.check()
+            if first_frame[0] is None and o.frames:
+                first_frame[0] = time.perf_counter() - t_run
+            if o.entry is not None:
+                res.shards_written += 1
+                res.object_stats[task.file] = (o.object_classes, o.object_num_noc)
+            else:
+                res.shards_empty += 1
+                for s in o.skipped:  # an empty shard's record is its skipped frames: they carry the fingerprint
+                    s["fingerprint"] = want[task.file]
+            res.frames_converted += o.frames
+            res.frames_skipped += sum(1 for s in o.skipped if s.get("frame_id") is not None)
+            res.tasks_skipped += sum(1 for s in o.skipped if s.get("frame_id") is None)
+            for k, v in o.times.items():
+                sums[k] += v
+            for k, v in o.counts.items():
+                res.counts[k] = res.counts.get(k, 0) + int(v)
+            if o.read_bytes is not None:
+                res.read_bytes = (res.read_bytes or 0) + o.read_bytes
+            w = res.per_worker.setdefault(o.pid, {"frames": 0, "busy_s": 0.0, "peak_rss_mb": 0.0})
+            w["frames"] += o.frames
+            w["busy_s"] += sum(o.times.get(k, 0.0) for k in ("convert_s", "write_s", "close_s"))
+            w["peak_rss_mb"] = max(w["peak_rss_mb"], o.peak_rss_mb)
+            committer.add(task.file, o.entry, o.skipped)
+            if bar is not None:
+                if not known:
+                    bar.update(1)
+                bar.set_postfix(frames=res.frames_converted, skipped=res.frames_skipped + res.tasks_skipped, refresh=False)
+
+        def on_dead(task: ShardTask, cause: str, exit_code: int | None) -> None:
+            log(f"warning: {cause}; its frames are recorded as skipped (cause worker) and the job goes on")
+            on_outcome(task, _worker_skips(task, cause, exit_code, want[task.file]))
+
+        executor = make_executor(backend, workers, max_retries, ray_address, log)
+        res.executor = executor.name
+        startup_s = 0.0
+        try:
+            if todo:
+                ts = time.perf_counter()
+                executor.start()
+                startup_s = time.perf_counter() - ts
+                t_run = time.perf_counter()
+                executor.run(todo, TaskRunner(out, row_group_frames, on_error, job_id), on_outcome, on_tick,
+                             lambda: committer.flush(force=False), on_dead if on_error == "skip" else None)
+        finally:
+            if bar is not None:
+                bar.close()
         committer.flush(force=True)
-        if hasattr(executor, "close"):
+        res.manifest = committer.draft()
+        res.skipped = res.manifest.skipped
+        res.wall_s = time.perf_counter() - t0
+        res.parent_cpu_s = time.process_time() - cpu0
+        res.worker_cpu_s = float(sums.get("cpu_s", 0.0))
+        res.times = {"plan_s": plan_s, "startup_s": startup_s, "first_frame_s": first_frame[0] or 0.0,
+                     "run_s": time.perf_counter() - t_run if todo else 0.0,
+                     **{k: float(sums.get(k, 0.0)) for k in ("convert_s", "write_s", "close_s")},
+                     "commit_s": committer.commit_s, "commits": committer.commits}
+        res.summary = (summarize or job_summary)(res)
+        res.manifest.summary = res.summary
+        committer.commit(res.manifest, lease.check)
+        committed = True
+        res.deleted += committer.deleted_after_commit
+    finally:
+        if not committed:
+            # Shards cut short by an error or an interrupt: the workers have stopped by now, so nothing
+            # writes this job's names any more. Its finished shards stay (the journal lists them, for
+            # --resume); a shard a worker completed after the parent stopped listening is not in the
+            # journal and is removed, with this job's temporaries. The committed dataset is untouched.
+            try:
+                committer.flush(force=True)
+                for uri in committer.unjournaled_files(t.file for t in todo):
+                    storage.delete(uri)
+            except OSError as exc:  # the store is what failed: the next run's clean-up removes them
+                log(f"warning: could not clean up after the failed job ({exc})")
+        if executor is not None and hasattr(executor, "close"):
             executor.close()
-        res.retries = list(getattr(executor, "retries", []))
-    res.skipped = committer.manifest.skipped
-    res.wall_s = time.perf_counter() - t0
-    res.parent_cpu_s = time.process_time() - cpu0
-    res.worker_cpu_s = float(sums.get("cpu_s", 0.0))
-    res.times = {"plan_s": plan_s, "startup_s": startup_s, "first_frame_s": first_frame[0] or 0.0,
-                 "run_s": time.perf_counter() - t_run if todo else 0.0,
-                 **{k: float(sums.get(k, 0.0)) for k in ("convert_s", "write_s", "close_s")},
-                 "commit_s": committer.commit_s, "commits": committer.commits}
+        if executor is not None:
+            res.retries = list(getattr(executor, "retries", []))
+        lease.release()
     return res
 
 
@@ -353,8 +437,8 @@ def summarize_shards(out_dir: str | os.PathLike[str], manifest: Manifest,
     classes: list[str] = []
     nocs: list[np.ndarray] = []
     for entry in manifest.shards:
-        if entry.file in known:
-            cls, noc = known[entry.file]
+        if entry.task_key in known:  # written in this run (reused and kept ones are read back)
+            cls, noc = known[entry.task_key]
             classes.extend(cls)
             nocs.append(np.asarray(noc, dtype=np.int64))
             continue
@@ -377,12 +461,19 @@ def summarize_shards(out_dir: str | os.PathLike[str], manifest: Manifest,
     }
 
 
+def format_causes(by_cause: dict[str, int]) -> str:
+    """``data 2, io 1, worker 0``: the skip counts per cause, for the summaries."""
+    return ", ".join(f"{k} {by_cause.get(k, 0)}" for k in SKIP_CAUSES)
+
+
 def job_summary(res: JobResult) -> dict[str, Any]:
     """The engine's part of a job summary (accounting, timing, per-worker figures)."""
     fps, fpw, rss = res.frames_per_s, res.frames_per_s_per_worker, res.peak_rss_mb_per_worker
     return {
         "frames_converted": res.frames_converted,
         "frames_skipped_now": res.frames_skipped,
+        "skipped_by_cause": res.skipped_by_cause,
+        "job_id": res.job_id,
         "frames_reused": res.frames_reused,
         "shards_written": res.shards_written,
         "shards_reused": res.shards_reused,

@@ -6,6 +6,14 @@ mtime go into its fingerprint, and a picklable *source*: a callable that yields,
 frame (``whole_task=True``: the whole unit is bad, e.g. a Waymo segment with a missing component).
 A source may keep counters in a ``counts`` dict (e.g. frames without lidar); they come back in the
 outcome and are summed over the job.
+
+Each failure has a *cause*: ``data`` (the file's content is malformed: permanent until the input's
+fingerprint changes), ``io`` (the file could not be read: an ``OSError`` such as permission denied
+or a network timeout; retried by every ``--resume``) or ``worker`` (the task killed its worker
+``--max-retries`` + 1 times; recorded by the job, see :mod:`.executors`).
+
+A task writes ``<stem>-<job id>.parquet`` (:func:`written_name`): a run never writes a file that an
+earlier run wrote, so a redone shard replaces its predecessor only when the manifest is committed.
 :func:`run_task` is what a worker runs: it streams the records into a
 :class:`~monojsg.schema.ShardWriter` and returns a :class:`TaskOutcome`. A task whose frames were
 all skipped writes no file (no 0-row shards).
@@ -25,7 +33,19 @@ from monojsg import storage
 from monojsg.geometry import DataFormatError
 from monojsg.schema import DEFAULT_ROW_GROUP_FRAMES, FrameRecord, ShardEntry, ShardWriter
 
+from .faults import checkpoint
+
 ON_ERROR_CHOICES = ("fail", "skip")
+#: Why a frame or task was skipped (see the module docstring).
+SKIP_CAUSES = ("data", "io", "worker")
+#: Causes that ``--resume`` retries (``data`` waits for the input to change).
+RETRIED_CAUSES = ("io", "worker")
+
+
+def written_name(key: str, job_id: str) -> str:
+    """The file a job writes for the planned shard ``key``: ``kitti-train-00003.parquet`` → ``kitti-train-00003-<job>.parquet``."""
+    stem = key[: -len(".parquet")] if key.endswith(".parquet") else key
+    return f"{stem}-{job_id}.parquet"
 
 
 class JobError(RuntimeError):
@@ -42,19 +62,22 @@ class FrameFailure:
     reason: str
     whole_task: bool = False
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. Waymo's segment and component
+    cause: str = "data"  # one of SKIP_CAUSES
 
     def to_dict(self, shard: str) -> dict[str, Any]:
         return {"frame_id": self.frame_id, "file": self.file, "line": self.line, "reason": self.reason,
-                **self.extra, "shard": shard}
+                "cause": self.cause, **self.extra, "shard": shard}
 
 
 def failure_from(exc: BaseException, frame_id: str | None, whole_task: bool = False, **extra: Any) -> FrameFailure:
-    """:class:`FrameFailure` of a ``DataFormatError`` (file and line) or an ``OSError`` (file)."""
+    """:class:`FrameFailure` of a ``DataFormatError`` (file and line; cause ``data``, or its ``cause``
+    attribute) or an ``OSError`` (file; cause ``io``)."""
     if isinstance(exc, DataFormatError):
-        return FrameFailure(frame_id, exc.path, exc.line, str(exc), whole_task, extra)
+        return FrameFailure(frame_id, exc.path, exc.line, str(exc), whole_task, extra, getattr(exc, "cause", "data"))
     where = getattr(exc, "filename", None)
-    reason = f"{where or frame_id}: {getattr(exc, 'strerror', None) or exc}"
-    return FrameFailure(frame_id, None if where is None else str(where), None, reason, whole_task, extra)
+    text = str(exc) if isinstance(exc, storage.StorageError) else getattr(exc, "strerror", None) or str(exc)
+    reason = text if isinstance(exc, storage.StorageError) else f"{where or frame_id}: {text}"
+    return FrameFailure(frame_id, None if where is None else str(where), None, reason, whole_task, extra, "io")
 
 
 Source = Callable[[], Iterable["FrameRecord | FrameFailure"]]
@@ -71,6 +94,7 @@ class ShardTask:
         inputs: URIs of the input files; their size and mtime are part of the fingerprint.
         frame_ids: the planned frame ids when known up front (KITTI), else empty (Waymo).
         num_frames: frames expected (progress bar), 0 if unknown.
+        fingerprint: set by the job before the task runs; stored in the shard's footer.
     """
 
     file: str
@@ -79,6 +103,7 @@ class ShardTask:
     inputs: tuple[str, ...] = ()
     frame_ids: tuple[str, ...] = ()
     num_frames: int = 0
+    fingerprint: dict[str, Any] = field(default_factory=dict, compare=False)
 
 
 @dataclass
@@ -121,8 +146,8 @@ def peak_rss_mb() -> float:
 class FrameFunctionSource:
     """Source of a task whose frames are ids converted one by one by ``fn(frame_id) -> FrameRecord``.
 
-    Bad input (``DataFormatError``, ``OSError``) becomes a :class:`FrameFailure` of that frame; any
-    other exception is a bug and propagates, naming the frame.
+    Bad input (``DataFormatError``: cause ``data``; ``OSError``: cause ``io``) becomes a
+    :class:`FrameFailure` of that frame; any other exception is a bug and propagates, naming the frame.
     """
 
     def __init__(self, fn: Callable[[str], FrameRecord], frame_ids: Sequence[str]) -> None:
@@ -151,23 +176,27 @@ class TaskRunner:
     out_dir: str
     row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES
     on_error: str = "fail"
+    job_id: str = "0" * 12
 
     def __call__(self, task: ShardTask, tick: Callable[[int], None] | None = None) -> TaskOutcome:
-        return run_task(task, self.out_dir, self.row_group_frames, self.on_error, tick)
+        return run_task(task, self.out_dir, self.row_group_frames, self.on_error, tick, self.job_id)
 
 
 def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES, on_error: str = "fail",
-             tick: Callable[[int], None] | None = None) -> TaskOutcome:
-    """Convert one task's frames and write its shard ``out_dir/task.file`` (see the module docstring).
+             tick: Callable[[int], None] | None = None, job_id: str = "0" * 12) -> TaskOutcome:
+    """Convert one task's frames and write its shard ``out_dir/<written_name(task.file, job_id)>``.
 
-    The shard is committed by :class:`~monojsg.schema.ShardWriter` (atomic locally); a task that
-    converts no frame, or stops on bad input with ``on_error="fail"``, leaves no file.
+    The shard is committed by :class:`~monojsg.schema.ShardWriter` (atomic locally) with its key,
+    fingerprint and skipped frames in its footer; a task that converts no frame, or stops on bad
+    input with ``on_error="fail"``, leaves no file.
     """
     cpu0 = time.process_time()
     rchar0 = read_bytes_so_far()
     convert_s = write_s = 0.0
     skipped: list[dict[str, Any]] = []
-    writer = ShardWriter(storage.join(out_dir, task.file), row_group_frames)
+    name = written_name(task.file, job_id)
+    info: dict[str, Any] = {"key": task.file, "fingerprint": task.fingerprint, "skipped": skipped}
+    writer = ShardWriter(storage.join(out_dir, name), row_group_frames, info=info)
     outcome = TaskOutcome(task.file, None, skipped, pid=os.getpid())
     items = iter(task.source())
     try:
@@ -203,9 +232,10 @@ def run_task(task: ShardTask, out_dir: str, row_group_frames: int = DEFAULT_ROW_
             writer.abort()  # every frame skipped: no 0-row shard
         else:
             digest = writer.close()
-            outcome.entry = ShardEntry(file=task.file, frame_ids=list(writer.frame_ids), num_rows=writer.num_rows,
+            checkpoint("shard_written")
+            outcome.entry = ShardEntry(file=name, frame_ids=list(writer.frame_ids), num_rows=writer.num_rows,
                                        sha256=digest, num_row_groups=writer.num_row_groups,
-                                       num_bytes=writer.num_bytes)
+                                       num_bytes=writer.num_bytes, fingerprint=dict(task.fingerprint), key=task.file)
             outcome.frames = writer.num_rows
         outcome.times = {"convert_s": convert_s, "write_s": write_s, "close_s": time.perf_counter() - t2}
         outcome.counts = dict(getattr(task.source, "counts", None) or {})

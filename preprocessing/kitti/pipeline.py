@@ -23,7 +23,6 @@ rows: image + calibration, no objects, no NOC, ``lidar_xyz`` null.
 from __future__ import annotations
 
 import os
-import re
 import struct
 import sys
 import time
@@ -45,9 +44,11 @@ from monojsg.geometry import (
     read_split_file,
 )
 from monojsg.geometry.transforms import transform_points_columns
-from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields
+from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields, safe_name
 
-from ..engine import ON_ERROR_CHOICES, JobError, job_summary, plan_frame_shards, run_job, summarize_shards
+from ..engine import ON_ERROR_CHOICES, JobError, JobResult, job_summary, plan_frame_shards, run_job, summarize_shards
+from ..engine.fingerprint import relative_name
+from ..engine.job import format_causes
 from ..noc import DEFAULT_MARGIN, GROUND_CLEARANCE, NEAR_PLANE, build_noc_targets
 
 #: Default frames per shard (≈ 1.1 MB per KITTI frame with lidar → ≈ 140 MB shards).
@@ -214,11 +215,20 @@ def inspect_image(data: bytes, path: str | Path) -> tuple[str, int, int]:
     raise DataFormatError(path, "not a PNG or JPEG image")
 
 
+def _unreadable(uri: str, what: str, exc: OSError) -> DataFormatError:
+    """The error of an input that exists but could not be read: cause ``io`` (retried by ``--resume``)."""
+    err = DataFormatError(uri, f"{what} file cannot be read ({exc})")
+    err.cause = "io"  # type: ignore[attr-defined]
+    return err
+
+
 def _read_input(uri: str, what: str) -> bytes:
     try:
         return storage.read_bytes(uri)
     except storage.StorageError as exc:
-        raise DataFormatError(uri, f"{what} file not found" if exc.errno == 2 else f"{what} file cannot be read ({exc})") from None
+        if exc.errno == 2:
+            raise DataFormatError(uri, f"{what} file not found") from None
+        raise _unreadable(uri, what, exc) from None
 
 
 def _read_image(folder: str, frame_id: str) -> tuple[str, bytes]:
@@ -229,7 +239,7 @@ def _read_image(folder: str, frame_id: str) -> tuple[str, bytes]:
             return uri, storage.read_bytes(uri)
         except storage.StorageError as exc:
             if exc.errno != 2:
-                raise DataFormatError(uri, f"image file cannot be read ({exc})") from None
+                raise _unreadable(uri, "image", exc) from None
     raise DataFormatError(storage.join(folder, "image_2", f"{frame_id}.png"), "image file not found")
 
 
@@ -308,10 +318,6 @@ class KittiFrameProcessor:
 FRAME_PARTS = {"image_2": None, "calib": ".txt", "label_2": ".txt", "velodyne": ".bin"}
 
 
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_\-]+", "_", name) or "split"
-
-
 def split_inputs(sp: KittiSplit) -> tuple[dict[str, list[str]], list[str]]:
     """Each frame's input file URIs, and one message per part with missing files — each folder listed once.
 
@@ -361,9 +367,12 @@ def preprocess_kitti(
     backend: str = "local",
     ray_address: str | None = None,
     max_retries: int = 1,
+    fingerprint_mode: str = "stat",
+    break_lease: bool = False,
+    rebuild_manifest: bool = False,
     log=None,
 ) -> dict[str, Any]:
-    """Convert a KITTI tree into shards + ``manifest.json``; returns the summary (also in the manifest).
+    """Convert a KITTI split into shards + ``manifest-kitti-<split>.json``; returns the summary (also in the manifest).
 
     Args:
         root_path: folder holding ``training/`` / ``testing/`` (or their ``object/`` parent).
@@ -384,6 +393,9 @@ def preprocess_kitti(
         store_lidar: fill ``lidar_xyz`` (every z-buffered in-image point).
         backend: ``"local"`` or ``"ray"`` (``ray_address``: a running cluster).
         max_retries: retries of a shard whose worker died.
+        fingerprint_mode: ``"stat"`` (inputs' sizes and mtimes) or ``"content"`` (their bytes' sha256 too).
+        break_lease: take this split's lease even from a live job.
+        rebuild_manifest: rebuild a corrupt manifest from the shards' footers (else the job refuses).
         log: where messages go (default: stderr).
     Returns:
         ``dict`` with ``frames``, ``objects`` (per class), ``noc_per_object`` (p5/median/p95),
@@ -408,11 +420,11 @@ def preprocess_kitti(
                                              "converts the others)")
         for msg in problems:
             log(f"warning: {sp.source}: {msg}; those frames are skipped")
-    config = {
+    root = resolve_root(root_path)
+    config = {  # nothing location-dependent: a moved tree keeps its fingerprints
         "dataset": "kitti",
         "split": sp.name,
-        "split_source": sp.source,
-        "root_path": _absolute(resolve_root(root_path)),
+        "split_source": relative_name(sp.source, root),
         "folder": os.path.basename(sp.folder.rstrip("/")),
         "labelled": sp.labelled,
         "box_margin": float(box_margin),
@@ -422,29 +434,36 @@ def preprocess_kitti(
         "store_lidar": bool(store_lidar),
         "schema_version": SCHEMA_VERSION,
     }
-    prefix = f"kitti-{_safe(sp.name)}"
+    prefix = f"kitti-{safe_name(sp.name)}"
     proc = KittiFrameProcessor(sp, box_margin, ground_clearance, store_lidar)
     tasks = plan_frame_shards(sp.frame_ids, frames_per_shard, prefix, proc, inputs.__getitem__)
-    res = run_job(out_dir, tasks, dataset="kitti", split=sp.name, config=config, prefix=f"{prefix}-",
+
+    def summarize(res: JobResult) -> dict[str, Any]:
+        ts = time.perf_counter()
+        summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
+        summary.update(job_summary(res))
+        summary["time_s"]["summary_s"] = round(time.perf_counter() - ts, 3)
+        wall = time.perf_counter() - t0
+        summary.update(
+            split=sp.name,
+            skipped=len(res.skipped),
+            skipped_frames=[{k: s.get(k) for k in ("frame_id", "reason", "cause")} for s in res.skipped],
+            frames_processed=res.frames_converted,
+            shards=len(res.manifest.shards),
+            wall_s=round(wall, 3),
+            frames_per_s=round(res.frames_converted / wall, 2) if wall > 0 and res.frames_converted else None,
+            out_dir=os.fspath(out_dir),
+            root_path=_absolute(root),
+            manifest=res.manifest.file_name,
+        )
+        return summary
+
+    res = run_job(out_dir, tasks, dataset="kitti", split=sp.name, config=config, input_root=root,
                   workers=workers, backend=backend, ray_address=ray_address, max_retries=max_retries,
                   resume=resume, on_error=on_error, progress=progress, desc=f"kitti {sp.name}",
-                  code_version=__version__, log=log)
-    ts = time.perf_counter()
-    summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
-    summary.update(job_summary(res))
-    summary["time_s"]["summary_s"] = round(time.perf_counter() - ts, 3)
-    wall = time.perf_counter() - t0
-    summary.update(
-        split=sp.name,
-        skipped=len(res.skipped),
-        skipped_frames=[{k: s[k] for k in ("frame_id", "reason")} for s in res.skipped],
-        frames_processed=res.frames_converted,
-        shards=len(res.manifest.shards),
-        wall_s=round(wall, 3),
-        frames_per_s=round(res.frames_converted / wall, 2) if wall > 0 and res.frames_converted else None,
-        out_dir=os.fspath(out_dir),
-    )
-    res.finish(summary)
+                  code_version=__version__, fingerprint_mode=fingerprint_mode, break_lease=break_lease,
+                  rebuild_manifest=rebuild_manifest, summarize=summarize, log=log)
+    summary = res.summary
     return summary
 
 
@@ -460,8 +479,9 @@ def format_summary(s: dict[str, Any]) -> str:
         "  objects: " + (", ".join(f"{k} {v}" for k, v in s["objects"].items()) or "none"),
         f"  NOC samples per object (DontCare excluded): p5 {f(noc['p5'])}, median {f(noc['median'])}, "
         f"p95 {f(noc['p95'])}; objects without NOC: {s['objects_without_noc']}; total {s['noc_samples']}",
-        f"  skipped: {s['skipped']}" + "".join(f"\n    {x['reason']}" for x in s["skipped_frames"][:20])
-        + (f"\n    ... and {s['skipped'] - 20} more (see manifest.json)" if s["skipped"] > 20 else ""),
+        f"  skipped: {s['skipped']} ({format_causes(s['skipped_by_cause'])})"
+        + "".join(f"\n    [{x.get('cause', 'data')}] {x['reason']}" for x in s["skipped_frames"][:20])
+        + (f"\n    ... and {s['skipped'] - 20} more (see {s.get('manifest', 'the manifest')})" if s["skipped"] > 20 else ""),
         f"  converted {s['frames_processed']} frames ({s['frames_skipped_now']} skipped), reused "
         f"{s['frames_reused']} ({s['shards_reused']} shards) in {s['wall_s']:.1f} s"
         + (f", {s['frames_per_s']:.1f} frames/s (converted frames) with {s['workers']} worker(s), {s['executor']}"

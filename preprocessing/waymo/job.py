@@ -34,6 +34,7 @@ from ..engine import (
     ON_ERROR_CHOICES,
     FrameFailure,
     JobError,
+    JobResult,
     ShardTask,
     failure_from,
     job_summary,
@@ -79,20 +80,24 @@ class SegmentSource:
     def _frames(self):
         if self.fmt == "v2":
             reader = SegmentReader(self.root, self.split, self.segment, self.camera_name, self.returns)
-            yield from reader.frames(self.frame_stride)
+            try:
+                yield from reader.frames(self.frame_stride)
+            finally:
+                self.counts["input_bytes_read"] = reader.bytes_read
         else:
             from .v1 import iter_segment_frames
 
             for _i, frame in iter_segment_frames(self.source, self.camera_name, self.frame_stride, self.returns):
                 yield frame
 
-    def _failure(self, component: str | None, path: Any, reason: str) -> FrameFailure:
+    def _failure(self, component: str | None, path: Any, reason: str, cause: str = "data") -> FrameFailure:
         return FrameFailure(None, None if path is None else str(path), None, reason, whole_task=True,
-                            extra={"segment": self.segment, "component": component})
+                            extra={"segment": self.segment, "component": component}, cause=cause)
 
     def __call__(self) -> Iterator[FrameRecord | FrameFailure]:
         no_lidar = NoLidarFrames(self.segment, self.camera_name)
         self.counts["frames_without_lidar"] = 0
+        self.counts["input_bytes_read"] = 0
         try:
             for frame in self._frames():
                 rec = convert_frame(frame, self.split, self.margin, self.min_lidar_points, self.keep_lidar)
@@ -100,14 +105,14 @@ class SegmentSource:
                 self.counts["frames_without_lidar"] = no_lidar.count
                 yield rec
         except WaymoSegmentError as exc:
-            yield self._failure(exc.component, exc.path, str(exc))
+            yield self._failure(exc.component, exc.path, str(exc), exc.cause)
         except TFRecordError as exc:
             yield self._failure("tfrecord", exc.path, str(WaymoSegmentError(self.segment, "tfrecord", exc.path,
                                                                             exc.message)))
         except (DataFormatError, OSError) as exc:
             f = failure_from(exc, None)
             err = WaymoSegmentError(self.segment, None, f.file, getattr(exc, "message", None) or str(exc))
-            yield self._failure(None, f.file, str(err))
+            yield self._failure(None, f.file, str(err), f.cause)
 
     def inputs(self) -> tuple[str, ...]:
         """URIs of the files this segment is read from (their sizes and mtimes go into the fingerprint)."""
@@ -153,6 +158,9 @@ def preprocess_waymo(
     segments: Sequence[str] | None = None,
     row_group_frames: int = DEFAULT_ROW_GROUP_FRAMES,
     progress: bool = True,
+    fingerprint_mode: str = "stat",
+    break_lease: bool = False,
+    rebuild_manifest: bool = False,
     log=None,
 ) -> dict[str, Any]:
     """Convert a Waymo split into shards under ``out_dir``; returns the summary (also in the manifest).
@@ -177,7 +185,9 @@ def preprocess_waymo(
         keep_lidar: store ``lidar_xyz`` (every z-buffered in-image point).
         backend: ``"local"`` or ``"ray"`` (one task per segment; ``ray_address``: a running cluster).
         max_retries: retries of a segment whose worker died.
-        segments: convert only these segments.
+        segments: convert only these segments: their entries are added to or replaced in the split's
+            manifest, every other segment's entry is kept (the manifest's config must be this one).
+        fingerprint_mode, break_lease, rebuild_manifest: see :func:`~monojsg.preprocessing.engine.run_job`.
     Raises:
         WaymoJobError naming the segment and the component with ``on_error="fail"``;
         :class:`~monojsg.preprocessing.engine.JobError` for a dead worker after its retries.
@@ -201,6 +211,9 @@ def preprocess_waymo(
     planned = plan_segments(root, split, fmt)
     if segments is not None:
         want = set(segments)
+        unknown = sorted(want - {p[0] for p in planned})
+        if unknown:
+            raise WaymoJobError(f"{root}: --segments names segment(s) not in split {split!r}: {', '.join(unknown)}")
         planned = [p for p in planned if p[0] in want]
     if not planned:
         raise WaymoJobError(f"{root}: no Waymo {fmt} segments found for split {split!r}")
@@ -213,28 +226,39 @@ def preprocess_waymo(
         src = SegmentSource(fmt, root, split, seg, source, CAMERA_NAMES[camera.upper()], int(frame_stride),
                             tuple(int(r) for r in returns), float(margin), int(min_lidar_points), bool(keep_lidar))
         tasks.append(ShardTask(f"waymo-{split}-{seg}.parquet", f"segment {seg}", src, src.inputs()))
+    def summarize(res: JobResult) -> dict[str, Any]:
+        summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
+        summary.update(job_summary(res))
+        wall = time.perf_counter() - t0
+        seg_skipped = [s for s in res.skipped if s.get("frame_id") is None]
+        summary["frames_without_lidar"] = res.counts.get("frames_without_lidar", 0)  # converted in this run
+        read = res.counts.get("input_bytes_read", 0)
+        summary.update({
+            "segments": len(planned),
+            "segments_in_manifest": len(res.manifest.shards),
+            "segments_converted": res.shards_written,
+            "segments_reused": res.shards_reused,
+            "segments_skipped": len(seg_skipped),
+            "wall_s": round(wall, 3),
+            "frames_per_s": round(res.frames_converted / wall, 3) if wall > 0 and res.frames_converted else None,
+            # the v2 reader's own count of the bytes it asked of the segments' files (the bucket read volume)
+            "input_mb_read": round(read / 2**20, 3),
+            "input_mb_read_per_frame": round(read / 2**20 / res.frames_converted, 3) if res.frames_converted else None,
+            "skipped": list(res.skipped),
+            "manifest": res.manifest.file_name,
+        })
+        return summary
+
     try:
-        res = run_job(out_dir, tasks, dataset="waymo", split=split, config=config, prefix=f"waymo-{split}-",
+        res = run_job(out_dir, tasks, dataset="waymo", split=split, config=config, input_root=root,
                       workers=workers, backend=backend, ray_address=ray_address, max_retries=max_retries,
                       resume=resume, on_error=on_error, progress=progress, desc=f"waymo {split}",
-                      code_version=__version__, row_group_frames=row_group_frames, log=log)
+                      code_version=__version__, row_group_frames=row_group_frames, partial=segments is not None,
+                      fingerprint_mode=fingerprint_mode, break_lease=break_lease, rebuild_manifest=rebuild_manifest,
+                      summarize=summarize, log=log)
     except WaymoJobError:
         raise
     except JobError as exc:  # every message names the segment (bad input, dead worker, bug)
         raise WaymoJobError(str(exc)) from None
-    summary = summarize_shards(out_dir, res.manifest, known=res.object_stats)
-    summary.update(job_summary(res))
-    wall = time.perf_counter() - t0
-    seg_skipped = [s for s in res.skipped if s.get("frame_id") is None]
-    summary["frames_without_lidar"] = res.counts.get("frames_without_lidar", 0)  # converted in this run
-    summary.update({
-        "segments": len(planned),
-        "segments_converted": res.shards_written,
-        "segments_reused": res.shards_reused,
-        "segments_skipped": len(seg_skipped),
-        "wall_s": round(wall, 3),
-        "frames_per_s": round(res.frames_converted / wall, 3) if wall > 0 and res.frames_converted else None,
-        "skipped": list(res.skipped),
-    })
-    res.finish(summary)
+    summary = res.summary
     return summary

@@ -17,6 +17,12 @@ are dropped as they come, and only what the camera needs is kept between passes 
 
 then frames are assembled in timestamp order. The small components (calibrations, poses, boxes)
 are read whole with column projection and filtered rows.
+
+Reads scale with the frames converted: with ``frame_stride`` k the streamed components read only
+the row groups whose ``key.frame_timestamp_micros`` statistics (min / max) can hold a wanted
+frame (:func:`row_groups_for`); a file without statistics, or whose row groups each span many
+frames, is read whole (a Parquet reader cannot read part of a row group's column chunk). Every
+byte the reader asks of its files is counted (:attr:`SegmentReader.bytes_read`).
 """
 
 from __future__ import annotations
@@ -74,11 +80,16 @@ def col(component: str, path: str) -> str:
 
 
 class WaymoSegmentError(DataFormatError):
-    """Bad input in one segment; names the segment and the component (and its file)."""
+    """Bad input in one segment; names the segment and the component (and its file).
 
-    def __init__(self, segment: str, component: str | None, path: str | Path | None, message: str) -> None:
+    ``cause``: ``"data"`` (malformed) or ``"io"`` (a file that could not be read).
+    """
+
+    def __init__(self, segment: str, component: str | None, path: str | Path | None, message: str,
+                 cause: str = "data") -> None:
         self.segment = segment
         self.component = component
+        self.cause = cause
         what = f"segment {segment}" + (f", component {component}" if component else "")
         super().__init__(path, f"{what}: {message}")
 
@@ -95,6 +106,66 @@ def list_segments(root: str | os.PathLike[str], split: str) -> list[str]:
         for f in storage.list_files(storage.join(root, split, comp), suffix=".parquet"):
             names.add(os.path.basename(f)[: -len(".parquet")])
     return sorted(names)
+
+
+class CountingFile:
+    """A read-only file object over a pyarrow file that counts the bytes read through it (:attr:`bytes_read`)."""
+
+    def __init__(self, inner: pa.NativeFile, counter: list[int]) -> None:
+        self.inner, self.counter = inner, counter
+        self.closed = False
+
+    def read(self, n: int = -1) -> bytes:
+        b = self.inner.read() if n is None or n < 0 else self.inner.read(n)
+        self.counter[0] += len(b)
+        return b
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        return self.inner.seek(pos, whence)
+
+    def tell(self) -> int:
+        return self.inner.tell()
+
+    def size(self) -> int:
+        return self.inner.size()
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        self.closed = True
+        self.inner.close()
+
+
+def row_groups_for(pf: pq.ParquetFile, wanted: np.ndarray) -> list[int] | None:
+    """Row groups of ``pf`` whose ``key.frame_timestamp_micros`` min / max can hold one of ``wanted`` (sorted);
+    None (read all) when the file has no such statistics."""
+    md = pf.metadata
+    try:
+        ci = pf.schema_arrow.names.index(TS)
+    except ValueError:
+        return None
+    if md.schema.column(ci).path != TS:  # nested columns shift the leaf index: find it by path
+        leaves = [md.schema.column(j).path for j in range(md.num_columns)]
+        if TS not in leaves:
+            return None
+        ci = leaves.index(TS)
+    out = []
+    for i in range(md.num_row_groups):
+        st = md.row_group(i).column(ci).statistics
+        if st is None or not st.has_min_max:
+            return None
+        lo, hi = int(st.min), int(st.max)
+        j = int(np.searchsorted(wanted, lo))
+        if j < wanted.size and wanted[j] <= hi:
+            out.append(i)
+    return out
 
 
 # --- key and value decoding -------------------------------------------------------------------
@@ -205,6 +276,7 @@ class SegmentReader:
         self.camera_name = int(camera_name)
         self.returns = tuple(returns)
         self.paths: dict[str, str] = {}
+        self._read_counter = [0]
         for comp in REQUIRED + OPTIONAL:
             p = component_path(root, split, comp, segment)
             if storage.stat(p) is not None:
@@ -213,17 +285,27 @@ class SegmentReader:
                 raise WaymoSegmentError(segment, comp, p, "component file is missing")
 
     # -- low-level reading with errors that name the component --------------------------------
-    def _err(self, comp: str, message: str) -> WaymoSegmentError:
-        return WaymoSegmentError(self.segment, comp, self.paths.get(comp), message)
+    def _err(self, comp: str, message: str, cause: str = "data") -> WaymoSegmentError:
+        return WaymoSegmentError(self.segment, comp, self.paths.get(comp), message, cause)
+
+    @property
+    def bytes_read(self) -> int:
+        """Bytes read from the segment's files so far (what an object store would serve)."""
+        return self._read_counter[0]
 
     def _file(self, comp: str, streamed: bool = False) -> pq.ParquetFile:
         try:
-            source = storage.open_input(self.paths[comp])
+            source = CountingFile(storage.open_input(self.paths[comp]), self._read_counter)
+        except OSError as exc:
+            raise self._err(comp, f"cannot be opened ({exc})", "io") from None
+        try:
             if streamed:
                 return pq.ParquetFile(source, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
             return pq.ParquetFile(source)
-        except (OSError, pa.ArrowInvalid) as exc:
+        except pa.ArrowInvalid as exc:
             raise self._err(comp, f"not a readable Parquet file ({exc})") from None
+        except OSError as exc:
+            raise self._err(comp, f"cannot be read ({exc})", "io") from None
 
     def _check_columns(self, comp: str, pf: pq.ParquetFile, columns: list[str]) -> None:
         have = set(pf.schema_arrow.names)
@@ -236,20 +318,29 @@ class SegmentReader:
         self._check_columns(comp, pf, columns)
         try:
             t = pf.read(columns=columns, use_threads=False)
-        except (OSError, pa.ArrowInvalid) as exc:
+        except pa.ArrowInvalid as exc:
             raise self._err(comp, f"cannot be read ({exc})") from None
+        except OSError as exc:
+            raise self._err(comp, f"cannot be read ({exc})", "io") from None
         if SEG in t.column_names:  # a file must hold only its own segment's rows
             seg = _plain(t.column(SEG))
             t = t.filter(pc.equal(seg, self.segment))
         return t
 
-    def _stream(self, comp: str, columns: list[str]) -> Iterator[pa.RecordBatch]:
+    def _stream(self, comp: str, columns: list[str], wanted: set[int] | None = None) -> Iterator[pa.RecordBatch]:
+        """Record batches of ``columns``; with ``wanted`` timestamps only the row groups that can hold them."""
         pf = self._file(comp, streamed=True)
         self._check_columns(comp, pf, columns)
+        groups = None if wanted is None else row_groups_for(pf, np.array(sorted(wanted), dtype=np.int64))
+        if groups is not None and not groups:
+            return
         try:
-            yield from pf.iter_batches(batch_size=STREAM_BATCH_ROWS, columns=columns, use_threads=False)
-        except (OSError, pa.ArrowInvalid) as exc:
+            yield from pf.iter_batches(batch_size=STREAM_BATCH_ROWS, row_groups=groups, columns=columns,
+                                       use_threads=False)
+        except pa.ArrowInvalid as exc:
             raise self._err(comp, f"cannot be read ({exc})") from None
+        except OSError as exc:
+            raise self._err(comp, f"cannot be read ({exc})", "io") from None
 
     def _keys(self, comp: str, with_laser: bool = False, with_camera: bool = False) -> tuple[np.ndarray, ...]:
         cols = [TS] + ([LASER] if with_laser else []) + ([CAM] if with_camera else [])
@@ -425,7 +516,7 @@ class SegmentReader:
         cols = [TS, LASER]
         for r in channels_ret:
             cols += [col(comp, f"range_image_return{r}.values"), col(comp, f"range_image_return{r}.shape")]
-        for batch in self._stream(comp, cols):
+        for batch in self._stream(comp, cols, wanted):
             try:
                 ts = int_values(batch.column(0))
                 laser = enum_values(batch.column(1), LASER_NAMES)
@@ -509,7 +600,7 @@ class SegmentReader:
         # pass 4: the images
         comp = "camera_image"
         images: dict[int, bytes] = {}
-        for batch in self._stream(comp, [TS, CAM, col(comp, "image")]):
+        for batch in self._stream(comp, [TS, CAM, col(comp, "image")], wanted):
             try:
                 ts = int_values(batch.column(0))
                 cam = enum_values(batch.column(1), CAMERA_NAMES)
