@@ -40,7 +40,9 @@ def dist_rank_world() -> tuple[int, int]:
 
 
 class ShardStream(IterableDataset):
-    """An ``IterableDataset`` over a shard directory (``manifest.json`` + Parquet shards), local or remote.
+    """An ``IterableDataset`` over a shard directory (a manifest + Parquet shards), local or remote.
+
+    ``split`` names the split when the directory holds several (``monojsg.schema.find_manifest``).
 
     Args:
         shard_dir: the output folder of ``monojsg preprocess`` (a path or a URI: ``s3://…``).
@@ -84,6 +86,7 @@ class ShardStream(IterableDataset):
         transform: Callable[[FrameRecord, np.random.Generator | None], Any] | None = None,
         columns: tuple[str, ...] = LOADER_COLUMNS,
         normalize: bool = True,
+        split: str | None = None,
     ) -> None:
         super().__init__()
         sc = stream or StreamConfig()
@@ -112,6 +115,7 @@ class ShardStream(IterableDataset):
             self.stream.cache_dir,
             self.stream.cache_bytes,
             open_files=self.stream.shuffle_row_groups + self.stream.read_ahead + 2,
+            split=split,
         )
         self.manifest = self.source.manifest
         shard_of, rg_of, rows = [], [], []
@@ -303,7 +307,7 @@ class ShardFrames(torch.utils.data.Dataset):
     """
 
     def __init__(self, shard_dir: str | os.PathLike[str], cfg: LoaderConfig | None = None, *, augment: bool = False,
-                 seed: int = 0, storage_options: dict[str, Any] | None = None) -> None:
+                 seed: int = 0, storage_options: dict[str, Any] | None = None, split: str | None = None) -> None:
         from monojsg.schema import ShardReader
 
         self.root = os.fspath(shard_dir)
@@ -312,7 +316,7 @@ class ShardFrames(torch.utils.data.Dataset):
         self.augment = augment
         self.seed = seed
         try:
-            self.reader = ShardReader(self.root, columns=LOADER_COLUMNS, storage_options=storage_options)
+            self.reader = ShardReader(self.root, columns=LOADER_COLUMNS, storage_options=storage_options, split=split)
         except FileNotFoundError as exc:
             raise ShardError(f"{exc.filename}: shard file is missing") from None
         self._ends = np.cumsum([s.num_rows for s in self.reader.manifest.shards])

@@ -152,6 +152,7 @@ def build_loader(
     prefetch_factor: int | None = None,
     device: str | torch.device | None = None,
     normalize: bool = True,
+    split: str | None = None,
 ) -> ShardLoader:
     """A :class:`ShardLoader` over :class:`ShardStream` (rank / world size from ``torch.distributed``).
 
@@ -177,6 +178,7 @@ def build_loader(
         batch_size=batch_size,
         drop_last=drop,
         normalize=False,
+        split=split,
     )
     kwargs: dict[str, Any] = {}
     if num_workers > 0 and prefetch_factor is not None:

@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import MANIFEST_NAME, Manifest, ShardError, check_schema_version
+from monojsg.schema import Manifest, ShardError, check_schema_version, find_manifest, shard_folder
 
 from .cache import ShardCache
 from .config import DEFAULT_READ_AHEAD
@@ -75,6 +75,7 @@ class ShardSource:
         storage_options: passed to :func:`monojsg.storage.resolve`.
         cache_dir, cache_bytes: a local cache for remote shards (``None``: stream them).
         open_files: files kept open per process.
+        split: the split's manifest, in a folder that holds several (:func:`~monojsg.schema.find_manifest`).
     """
 
     def __init__(
@@ -84,11 +85,12 @@ class ShardSource:
         cache_dir: str | os.PathLike[str] | None = None,
         cache_bytes: int = 0,
         open_files: int = 8,
+        split: str | None = None,
     ) -> None:
-        self.root = os.fspath(root)
         self.storage_options = dict(storage_options or {})
-        self.manifest = Manifest.read(self.root, self.storage_options)
-        self.manifest_uri = storage.join(self.root, MANIFEST_NAME)
+        self.manifest_uri = find_manifest(root, split, storage_options=self.storage_options)
+        self.root = shard_folder(root)
+        self.manifest = Manifest.read(self.manifest_uri, self.storage_options)
         self.open_files = max(1, int(open_files))
         self.files: list[ShardFile] = []
         self.meta: list[pq.FileMetaData] = []

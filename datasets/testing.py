@@ -145,7 +145,7 @@ def write_synthetic_shards(
     seed: int = 0,
     **record_kwargs,
 ) -> Manifest:
-    """Write ``num_frames`` synthetic frames as shards + ``manifest.json`` into ``out_dir``."""
+    """Write ``num_frames`` synthetic frames as shards + their manifest into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     manifest = Manifest(dataset="synthetic", split="train", config={"seed": seed}, code_version="test")
@@ -285,14 +285,14 @@ class CountingProxy:
 
 
 def upload_shards(shard_dir: str | Path, dest: str, storage_options: dict | None = None) -> str:
-    """Copy a local shard directory (``manifest.json`` + the shards it lists) to ``dest`` (a URI); returns ``dest``."""
+    """Copy a local shard directory (its manifest + the shards it lists) to ``dest`` (a URI); returns ``dest``."""
     from monojsg import storage
 
     src = Path(shard_dir)
     m = Manifest.read(src)
     for entry in m.shards:
         storage.write_bytes(storage.join(dest, entry.file), (src / entry.file).read_bytes(), storage_options)
-    storage.write_bytes(storage.join(dest, "manifest.json"), (src / "manifest.json").read_bytes(), storage_options)
+    storage.write_bytes(storage.join(dest, m.file_name), (src / m.file_name).read_bytes(), storage_options)
     return dest
 
 

@@ -34,11 +34,15 @@ class DataConfig:
     ``max_objects``, ``flip_prob``, ``noc_stride``, ...) and the stream's ``StreamConfig`` fields
     (``shuffle_row_groups``, ``shuffle_buffer``, ``read_ahead``, ``cache_dir``, ``cache_bytes``,
     ``storage_options``, ``persistent_workers``, ``normalize_on_device``; docs/loader.md); they
-    are validated by the loader itself. ``train_shards`` / ``val_shards`` may be object-store URIs.
+    are validated by the loader itself. ``train_shards`` / ``val_shards`` may be object-store URIs;
+    ``train_split`` / ``val_split`` name the split in a folder that holds several (train and val
+    written into one output folder); with one split in the folder they may stay unset.
     """
 
     train_shards: str | None = None
     val_shards: str | None = None
+    train_split: str | None = None
+    val_split: str | None = None
     batch_size: int = 8  # per process (the official code: 8 per GPU)
     num_workers: int = 2
     loader: dict[str, Any] = field(default_factory=dict)

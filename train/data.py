@@ -59,7 +59,8 @@ def build_loader(cfg: ExperimentConfig, split: str, dist_info: DistInfo) -> Any:
             raise ConfigError("data.train_shards is not set (a shard directory written by `monojsg preprocess`)")
         return build_shard_loader(d.train_shards, lc, batch_size=d.batch_size, num_workers=d.num_workers,
                                   shuffle=True, seed=cfg.seed, rank=dist_info.rank,
-                                  world_size=dist_info.world_size, stream=sc, device=device)  # fmt: skip
+                                  world_size=dist_info.world_size, stream=sc, device=device,
+                                  split=d.train_split)  # fmt: skip
     if split == "val":
         if not d.val_shards:
             raise ConfigError("data.val_shards is not set")
@@ -67,5 +68,5 @@ def build_loader(cfg: ExperimentConfig, split: str, dist_info: DistInfo) -> Any:
         val_stream = dataclasses.replace(sc, persistent_workers=False)
         return build_shard_loader(d.val_shards, lc, batch_size=d.val_batch_size, num_workers=d.num_workers,
                                   shuffle=False, seed=cfg.seed, rank=0, world_size=1, augment=False,
-                                  drop_last=False, stream=val_stream, device=device)  # fmt: skip
+                                  drop_last=False, stream=val_stream, device=device, split=d.val_split)  # fmt: skip
     raise ValueError(f"unknown split {split!r}")

@@ -19,13 +19,14 @@ import torch
 from monojsg.geometry import KittiObjects, write_kitti_label
 
 
-def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = None) -> dict[str, KittiObjects]:
-    """Per-frame GT objects (every labelled class, original image coordinates) from a shard directory."""
+def ground_truth_from_shards(root: str | Path, frame_ids: list[str] | None = None,
+                             split: str | None = None) -> dict[str, KittiObjects]:
+    """Per-frame GT objects (every labelled class, original image coordinates) from a shard directory (its ``split``)."""
     from monojsg.schema import ShardReader
 
     cols = ["frame_id", "obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "obj_box2d", "obj_dims_hwl",
             "obj_location", "obj_rotation_y"]  # fmt: skip
-    reader = ShardReader(root, columns=cols)
+    reader = ShardReader(root, columns=cols, split=split)
     wanted = None if frame_ids is None else set(frame_ids)
     out: dict[str, KittiObjects] = {}
     for i in range(len(reader)):
@@ -78,7 +79,7 @@ def run_validation(trainer, loader) -> dict[str, Any]:
     metrics: dict[str, Any] = {"frames": len(dets), "detections": int(sum(len(d) for d in dets.values()))}
     gt = trainer.val_gt
     if gt is None and trainer.cfg.data.val_shards:
-        gt = ground_truth_from_shards(trainer.cfg.data.val_shards)
+        gt = ground_truth_from_shards(trainer.cfg.data.val_shards, split=trainer.cfg.data.val_split)
         trainer.val_gt = gt
     if gt:
         gt = {k: v for k, v in gt.items() if k in dets}

@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gt", help="ground-truth table (Parquet)")
     parser.add_argument("--pred", help="prediction table (Parquet)")
     parser.add_argument("--shards", help="Waymo shard directory (instead of --gt)")
+    parser.add_argument("--split", default=None,
+                        help="with --shards: the split, when the directory holds several")
     parser.add_argument("--results", help="directory of KITTI result files R/<frame_id>.txt (with --shards)")
     parser.add_argument("--mode", choices=("3d", "let"), default="3d", help="3D AP/APH or camera-only LET-AP/APH/APL")
     parser.add_argument(
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
                 print("error: --shards needs --results (the `monojsg infer` output directory)", file=sys.stderr)
                 return 2
             counts = "top" if args.mode == "let" else "lidar"
-            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=counts)
+            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=counts, split=args.split)
             print(
                 f"read {summary.frames} frames: {summary.gt_boxes} GT boxes ({summary.gt_without_points} without "
                 f"{'top-' if counts == 'top' else ''}lidar points, dropped), {summary.pred_boxes} predictions, "

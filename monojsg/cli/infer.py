@@ -25,7 +25,9 @@ uses the shards' lidar and 'gt' their labels at test time.
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="CKPT", help="checkpoint written by `monojsg train` (last.pt, ...)")
-    parser.add_argument("--shards", required=True, help="shard directory (with manifest.json) to run on")
+    parser.add_argument("--shards", required=True, help="shard directory written by 'monojsg preprocess' to run on")
+    parser.add_argument("--split", default=None,
+                        help="the split to read when the directory holds several (train and val written into one folder)")
     parser.add_argument("--out-dir", required=True, help="where the result files and timing.json go")
     parser.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -108,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         loader_cfg = LoaderConfig.from_dict(dict(cfg.data.loader))
-        frames = ShardFrames(args.shards, loader_cfg, augment=False)
+        frames = ShardFrames(args.shards, loader_cfg, augment=False, split=args.split)
     except (ShardError, FileNotFoundError, ValueError) as exc:
         print(f"error: {args.shards}: {exc}", file=sys.stderr)
         return 2

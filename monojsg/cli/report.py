@@ -19,9 +19,13 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("shards", help="shard directory written by 'monojsg preprocess' (holds manifest.json)")
+    p.add_argument("shards", help="shard directory written by 'monojsg preprocess' (or one of its manifest files)")
+    p.add_argument("--split", default=None,
+                   help="the split to report when the directory holds several (e.g. train and val written into one "
+                        "folder); the error without it lists the splits present")
     p.add_argument("--out-dir", required=True, help="report folder (index.html, *.parquet, img/)")
     p.add_argument("--compare", metavar="B", help="a second shard directory to draw beside the first")
+    p.add_argument("--compare-split", default=None, help="the split of --compare, when its directory holds several")
     p.add_argument("--names", nargs=2, metavar=("A", "B"), help="labels of the two sets (default: folder names)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random gallery and the scatter sample")
     p.add_argument("--no-html", action="store_true", help="only the tables and summary.json (no plots, no crops)")
@@ -35,11 +39,13 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from monojsg.report import build_report
-    from monojsg.schema import ShardError
+    from monojsg.schema import ShardError, find_manifest
 
     try:
+        shards = find_manifest(args.shards, args.split) if args.split else args.shards
+        compare = find_manifest(args.compare, args.compare_split) if args.compare and args.compare_split else args.compare
         s = build_report(
-            args.shards, args.out_dir, compare=args.compare, names=tuple(args.names) if args.names else None,
+            shards, args.out_dir, compare=compare, names=tuple(args.names) if args.names else None,
             seed=args.seed, html=not args.no_html, with_lidar=not args.no_lidar, progress=not args.no_progress,
         )  # fmt: skip
     except ShardError as exc:

@@ -13,7 +13,9 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("shards", help="shard directory written by 'monojsg preprocess'")
+    p.add_argument("shards", help="shard directory written by 'monojsg preprocess' (or one of its manifest files)")
+    p.add_argument("--split", default=None,
+                   help="the split to read when the directory holds several (train and val written into one folder)")
     sel = p.add_mutually_exclusive_group()
     sel.add_argument("--frame-id", nargs="+", help="frame id(s)")
     sel.add_argument("--index", type=int, nargs="+", help="frame index(es) in manifest order")
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from monojsg.visualization.select import select_indices
 
     try:
-        reader = ShardReader(args.shards)
+        reader = ShardReader(args.shards, split=args.split)
         idx = select_indices(reader, args.frame_id, args.index, args.sample, args.seed)
     except (ShardError, KeyError, IndexError) as exc:
         print(f"error: {exc}", file=sys.stderr)

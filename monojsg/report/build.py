@@ -11,7 +11,7 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import Manifest
+from monojsg.schema import Manifest, shard_folder
 
 from .aggregate import ChangeTracker, SetAggregates
 from .plots import PLOTS
@@ -21,6 +21,10 @@ IMG_DIR = "img"
 
 
 def _name(root: str | Path) -> str:
+    r = os.fspath(root)
+    if r.rstrip("/").endswith(".json"):  # a manifest of a folder with several splits: folder/dataset-split
+        stem = r.rstrip("/").replace("\\", "/").rsplit("/", 1)[-1][: -len(".json")]
+        return f"{_name(shard_folder(r))}/{stem.removeprefix('manifest-')}"
     if not storage.is_local(root):
         parts = os.fspath(root).rstrip("/").rsplit("/", 2)
         return "/".join(parts[-2:]) if parts[-1] == "shards" else parts[-1]

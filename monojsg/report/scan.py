@@ -4,7 +4,6 @@ whatever the number of frames."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import Manifest, ShardError, open_shard
+from monojsg.schema import Manifest, ShardError, open_shard, shard_folder
 
 from .aggregate import ChangeTracker, SetAggregates
 from .tables import LIDAR_COLUMN, TABLE_COLUMNS, extra_count_columns, row_group_tables, skipped_frames_table
@@ -30,11 +29,11 @@ class RowGroup:
 
 def iter_row_groups(root: str | Path, columns: list[str]) -> Iterator[RowGroup]:
     """Every row group of the shard set in manifest order, projected to ``columns`` (those present)."""
-    root = os.fspath(root)
     man = Manifest.read(root)
+    folder = shard_folder(root)
     first = 0
     for entry in man.shards:
-        path = storage.join(root, entry.file)
+        path = storage.join(folder, entry.file)
         pf = open_shard(path, expected_bytes=entry.num_bytes, listed=True)
         have = [c for c in columns if c in pf.schema_arrow.names]
         for rg in range(pf.metadata.num_row_groups):
@@ -83,7 +82,7 @@ def scan_shard_set(
     extras: list[str] = []
     if man.shards:
         try:
-            extras = extra_count_columns(open_shard(storage.join(root, man.shards[0].file)).schema_arrow.names)
+            extras = extra_count_columns(open_shard(storage.join(shard_folder(root), man.shards[0].file)).schema_arrow.names)
         except ShardError:
             pass  # iter_row_groups names the file and the problem
     cols = list(TABLE_COLUMNS) + ([LIDAR_COLUMN] if with_lidar else []) + extras

@@ -45,6 +45,7 @@ from monojsg.schema.manifest import (
     list_manifests,
     manifest_name,
     safe_name,
+    shard_folder,
 )
 from monojsg.schema.reader import ShardReader, check_schema_version, open_shard
 from monojsg.schema.writer import SHARD_INFO_KEY, ShardWriter, read_shard_info, sha256_file, write_shard
@@ -76,6 +77,7 @@ __all__ = [
     "list_manifests",
     "manifest_name",
     "safe_name",
+    "shard_folder",
     "mask_to_rle",
     "object_fields",
     "open_shard",

@@ -64,6 +64,14 @@ def list_manifests(root: str | os.PathLike[str], storage_options: dict[str, Any]
     return out
 
 
+def shard_folder(root: str | os.PathLike[str]) -> str:
+    """The folder of a shard set given as its folder or as its manifest file (shards are named relative to it)."""
+    r = os.fspath(root)
+    if not r.rstrip("/").endswith(".json"):
+        return r
+    return os.path.dirname(r) if storage.is_local(r) else r.rstrip("/").rsplit("/", 1)[0]
+
+
 def find_manifest(root: str | os.PathLike[str], split: str | None = None, dataset: str | None = None,
                   storage_options: dict[str, Any] | None = None) -> str:
     """The manifest URI of ``split`` (and ``dataset``) in the folder ``root`` — the one resolver of every reader.

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 from monojsg import storage
 from monojsg.schema.codec import table_to_records
 from monojsg.schema.columns import SCHEMA_VERSION, SCHEMA_VERSION_KEY, FrameRecord, ShardError
-from monojsg.schema.manifest import Manifest
+from monojsg.schema.manifest import Manifest, shard_folder
 
 
 def check_schema_version(path: str | os.PathLike[str], schema: pa.Schema | None = None, storage_options: dict[str, Any] | None = None) -> None:
@@ -69,15 +69,16 @@ class ShardReader:
 
     ``len(reader)``, ``reader[i]`` → :class:`FrameRecord`, ``reader.by_frame_id(fid)``, and
     ``reader.frame_ids``. Row groups are read on demand (one cached), optionally projecting
-    ``columns``.
+    ``columns``. ``split`` picks the manifest of a folder that holds several (:func:`find_manifest`).
     """
 
     def __init__(
-        self, root: str | os.PathLike[str], columns: Iterable[str] | None = None, storage_options: dict[str, Any] | None = None
+        self, root: str | os.PathLike[str], columns: Iterable[str] | None = None, storage_options: dict[str, Any] | None = None,
+        split: str | None = None,
     ) -> None:
-        self.root = os.fspath(root)
+        self.manifest = Manifest.read(root, storage_options, split=split)
+        self.root = shard_folder(root)
         self.storage_options = storage_options
-        self.manifest = Manifest.read(self.root, storage_options)
         self.columns = None if columns is None else list(dict.fromkeys(["frame_id", *columns]))
         self._index: list[tuple[int, int, int]] = []  # (shard, row group, row in group)
         self._files: list[pq.ParquetFile | None] = [None] * len(self.manifest.shards)

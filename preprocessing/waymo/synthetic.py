@@ -69,6 +69,10 @@ class SyntheticConfig:
     compression: str = "snappy"
     with_projection: bool = True
     with_projected_boxes: bool = True
+    #: frames per row group of the per-frame components (0: one row group per file). The default, one
+    #: frame per row group in time order, is the layout of waymo-open-dataset#841's re-encoding (the
+    #: real release's big files have large row groups of unordered rows: see docs/waymo.md).
+    row_group_frames: int = 1
 
     @classmethod
     def full_size(cls, **kw) -> SyntheticConfig:
@@ -231,24 +235,32 @@ def _list_f32(arrays: list[np.ndarray]) -> pa.Array:
 
 
 class _Writers:
-    """One ParquetWriter per component, row groups appended frame by frame (bounded memory)."""
+    """One ParquetWriter per component; a row group every ``row_group_frames`` frames (0: one per file).
 
-    def __init__(self, root: Path, split: str, segment: str, compression: str, quirks: bool) -> None:
+    Rows are written in time order, one frame's rows together (``quirks`` shuffles them within a row
+    group, as the real files' rows are unordered).
+    """
+
+    def __init__(self, root: Path, split: str, segment: str, compression: str, quirks: bool,
+                 row_group_frames: int = 1, shuffle_rng: np.random.Generator | None = None) -> None:
         self.root, self.split, self.segment = root, split, segment
         self.compression, self.quirks = compression, quirks
+        self.row_group_frames = int(row_group_frames)
+        self.shuffle_rng = shuffle_rng
         self.writers: dict[str, pq.ParquetWriter] = {}
         self.paths: dict[str, Path] = {}
         self.rows: dict[str, int] = {}
+        self.pending: dict[str, list[pa.Table]] = {}
+        self._shuffle: dict[str, bool] = {}
 
-    def write(self, comp: str, columns: dict[str, pa.Array], shuffle_rng: np.random.Generator | None = None) -> None:
+    def write(self, comp: str, columns: dict[str, pa.Array], shuffle: bool = False) -> None:
         n = len(next(iter(columns.values())))
         cols = {SEG: pa.array([self.segment] * n, pa.string()), **columns}
         if self.quirks:
             start = self.rows.get(comp, 0)
             cols = {"index": pa.array([str(start + i) for i in range(n)], pa.string()), **cols}
         table = pa.table(cols)
-        if shuffle_rng is not None and n > 1:
-            table = table.take(pa.array(shuffle_rng.permutation(n)))
+        self.rows[comp] = self.rows.get(comp, 0) + n
         if comp not in self.writers:
             d = self.root / self.split / comp
             d.mkdir(parents=True, exist_ok=True)
@@ -257,11 +269,23 @@ class _Writers:
             self.writers[comp] = pq.ParquetWriter(self.paths[comp].with_suffix(".parquet.tmp"), table.schema,
                                                   compression=self.compression, use_dictionary=keys,
                                                   write_statistics=keys)
-        self.writers[comp].write_table(table)
-        self.rows[comp] = self.rows.get(comp, 0) + n
+        self.pending.setdefault(comp, []).append(table)
+        self._shuffle[comp] = shuffle
+        if self.row_group_frames and len(self.pending[comp]) >= self.row_group_frames:
+            self._flush(comp)
+
+    def _flush(self, comp: str) -> None:
+        tables = self.pending.pop(comp, [])
+        if not tables:
+            return
+        table = pa.concat_tables(tables)
+        if self._shuffle.get(comp) and self.shuffle_rng is not None and table.num_rows > 1:
+            table = table.take(pa.array(self.shuffle_rng.permutation(table.num_rows)))
+        self.writers[comp].write_table(table, row_group_size=table.num_rows)
 
     def close(self) -> None:
         for comp, w in self.writers.items():
+            self._flush(comp)
             w.close()
             self.paths[comp].with_suffix(".parquet.tmp").replace(self.paths[comp])
 
@@ -285,7 +309,7 @@ def write_synthetic_segment(
     timestamps = t0_us + np.arange(cfg.num_frames, dtype=np.int64) * int(FRAME_PERIOD_S * 1e6)
     world_origin = np.array([4012.5, -2203.75, 51.0])
     pose_dtype = np.float32 if cfg.quirks else np.float64
-    w = _Writers(root, split, segment, cfg.compression, cfg.quirks)
+    w = _Writers(root, split, segment, cfg.compression, cfg.quirks, cfg.row_group_frames, shuffle)
     q = cfg.quirks
 
     # --- calibrations ---------------------------------------------------------------------------
@@ -421,13 +445,13 @@ def write_synthetic_segment(
         w.write(comp, {TS: tsa, LASER: _enum_array(lnames, LASER_NAMES, q, as_int32=True),
                        **{c(comp, f"range_image_return{k}.values"): _list_f32([x[1][k - 1] for x in lidar_rows]) for k in (1, 2)},
                        **{c(comp, f"range_image_return{k}.shape"): _fsl(np.array([x[1][k - 1].shape for x in lidar_rows]), 3, pa.int32())
-                          for k in (1, 2)}}, shuffle)
+                          for k in (1, 2)}}, shuffle=True)
         if cfg.with_projection:
             comp = "lidar_camera_projection"
             w.write(comp, {TS: tsa, LASER: _enum_array(lnames, LASER_NAMES, q, as_int32=True),
                            **{c(comp, f"range_image_return{k}.values"): _list_f32([x[1][k - 1] for x in cp_rows]) for k in (1, 2)},
                            **{c(comp, f"range_image_return{k}.shape"): _fsl(np.array([x[1][k - 1].shape for x in cp_rows]), 3, pa.int32())
-                              for k in (1, 2)}}, shuffle)
+                              for k in (1, 2)}}, shuffle=True)
         if pose_row is not None:
             comp = "lidar_pose"
             w.write(comp, {TS: pa.array([ts], pa.int64()), LASER: _enum_array([TOP], LASER_NAMES, q, as_int32=True),
@@ -448,7 +472,7 @@ def write_synthetic_segment(
                        c(comp, "num_lidar_points_in_box"): pa.array(counts, pa.int64()),
                        c(comp, "num_top_lidar_points_in_box"): pa.array(top_counts, pa.int64()),
                        c(comp, "difficulty_level.detection"): pa.array(diff, pa.int8()),
-                       c(comp, "difficulty_level.tracking"): pa.array(diff, pa.int8())}, shuffle)
+                       c(comp, "difficulty_level.tracking"): pa.array(diff, pa.int8())}, shuffle=True)
         # projected boxes (of the true boxes, as Waymo's projected_lidar_box) and the image
         loc, dims, ry = waymo_boxes_to_kitti(cv_, sizes, hv, T_cam)
         corners = waymo_box_corners_camera(cv_, sizes, hv, T_cam)
@@ -480,7 +504,7 @@ def write_synthetic_segment(
         w.write(comp, {TS: pa.array([ts, ts], pa.int64()), CAM: _enum_array([2, 1], CAMERA_NAMES, q),
                        c(comp, "image"): pa.array([small, jpeg], pa.binary()),
                        c(comp, "pose.transform"): _fsl(np.stack([F, F]), 16),
-                       c(comp, "pose_timestamp"): pa.array([ts * 1e-6] * 2)}, shuffle)
+                       c(comp, "pose_timestamp"): pa.array([ts * 1e-6] * 2)}, shuffle=True)
     w.close()
     return SyntheticSegment(segment, timestamps, E_cam, intrinsic, {k: v[0] for k, v in lasers.items()},
                             boxes_out, truth, nlz_pixels)

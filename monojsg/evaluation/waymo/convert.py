@@ -142,12 +142,12 @@ def _table(parts: dict[str, list], kind: str) -> BoxTable:
 
 
 def load_shards_and_results(
-    shards: str | Path, results_dir: str | Path | None = None, point_counts: str = "lidar"
+    shards: str | Path, results_dir: str | Path | None = None, point_counts: str = "lidar", split: str | None = None
 ) -> tuple[BoxTable, BoxTable, ConversionSummary]:
     """Ground truth from a Waymo shard directory and, optionally, predictions from result files.
 
     Args:
-        shards: a ``monojsg preprocess waymo`` output directory (``manifest.json`` + shards).
+        shards: a ``monojsg preprocess waymo`` output directory (a manifest + shards; ``split`` picks one of several).
         results_dir: ``monojsg infer`` output: ``R/<frame_id>.txt`` (or ``R/<segment>_<timestamp>.txt``)
             per frame, 16 KITTI fields with the score; a missing file means no detections.
         point_counts: ``"lidar"`` — each GT box's ``num_lidar_points`` is the dataset's
@@ -164,7 +164,7 @@ def load_shards_and_results(
     if point_counts not in POINT_COUNT_COLUMNS:
         raise ValueError(f"point_counts must be one of {sorted(POINT_COUNT_COLUMNS)}, got {point_counts!r}")
     count_column = POINT_COUNT_COLUMNS[point_counts]
-    reader = ShardReader(shards, columns=_SHARD_COLUMNS)
+    reader = ShardReader(shards, columns=_SHARD_COLUMNS, split=split)
     shard_of = {fid: e.file for e in reader.manifest.shards for fid in e.frame_ids}
     res = None if results_dir is None else Path(results_dir)
     if res is not None and not res.is_dir():
@@ -179,7 +179,7 @@ def load_shards_and_results(
         seg, ts = split_frame_id(rec.frame_id, rec.timestamp_micros)
         summary.frames += 1
         counts = getattr(rec, count_column)
-        where = f"{Path(shards) / shard_of.get(rec.frame_id, '?')} (frame {rec.frame_id})"
+        where = f"{Path(reader.root) / shard_of.get(rec.frame_id, '?')} (frame {rec.frame_id})"
         if rec.dataset != "waymo":
             raise ShardError(f"{where}: a {rec.dataset!r} shard, not a Waymo one (monojsg preprocess waymo)")
         if counts is None:
