@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from pathlib import Path
 
 import pytest
 import torch
 from monojsg.datasets import LoaderConfig, ShardCache, ShardFrames, StreamConfig, build_loader
 from monojsg.datasets.testing import CountingProxy, upload_shards, write_synthetic_shards
 
-from monojsg.schema import Manifest, ShardError
+from monojsg.schema import Manifest, ShardError, find_manifest
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")
@@ -73,7 +74,7 @@ def test_cache_reads_each_shard_once_over_http(local_shards, s3_env, tmp_path, m
         assert len(cached) == len(Manifest.read(local_shards).shards)
         # construction: the manifest and two exact range reads per footer (+ HTTP headers, < 2 KiB a request)
         shards = Manifest.read(local_shards).shards
-        exact = (local_shards / "manifest.json").stat().st_size + sum(_footer_len(local_shards / s.file) for s in shards)
+        exact = Path(find_manifest(local_shards)).stat().st_size + sum(_footer_len(local_shards / s.file) for s in shards)
         assert exact <= footers <= exact + 2048 * (1 + 3 * len(shards))
 
 

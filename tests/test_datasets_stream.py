@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -22,7 +23,7 @@ from monojsg.datasets.targets import normalize_batch
 from monojsg.datasets.testing import make_frame_record, write_synthetic_shards
 
 from monojsg.geometry import flip_image, noc_to_camera, project
-from monojsg.schema import SCHEMA_VERSION_KEY, Manifest, ShardEntry, ShardError, write_shard
+from monojsg.schema import SCHEMA_VERSION_KEY, Manifest, ShardEntry, ShardError, find_manifest, write_shard
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create")
@@ -176,10 +177,10 @@ def test_unknown_schema_version_and_missing_shard(tmp_path):
     (d / "s0.parquet").unlink()
     with pytest.raises(ShardError, match=r"s0\.parquet.*missing"):
         build_loader(d, CFG, batch_size=2, num_workers=0)
-    m = json.loads((d / "manifest.json").read_text())
+    m = json.loads(Path(find_manifest(d)).read_text())
     m["schema_version"] = 2
-    (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(ShardError, match=r"manifest\.json: schema version 2"):
+    Path(find_manifest(d)).write_text(json.dumps(m))
+    with pytest.raises(ShardError, match=r"manifest-synthetic-train\.json: schema version 2"):
         ShardStream(d, CFG)
 
 

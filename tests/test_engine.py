@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from jobs import signal_when_committed
+from jobs import data_checksums, folder_keys, journal_entries, shard_contents, signal_when_committed
 from monojsg.preprocessing.engine import JobError, fingerprint, plan_frame_shards, run_job
 from monojsg.preprocessing.kitti import KittiFrameProcessor, preprocess_kitti, resolve_split
 from monojsg.preprocessing.kitti.pipeline import split_inputs
@@ -41,7 +41,7 @@ def make_tree(dst: Path, src: Path, n: int, copy: bool = False) -> list[str]:
 
 
 def shas(out: Path) -> list[tuple[str, list[str], str]]:
-    return [(s.file, s.frame_ids, s.sha256) for s in Manifest.read(out).shards]
+    return shard_contents(out)
 
 
 class KillOnce:
@@ -81,7 +81,7 @@ def _kitti_tasks(root: Path, fn_wrap=None, frames_per_shard: int = 2):
 
 def _run(root: Path, out: Path, fn_wrap=None, frames_per_shard: int = 2, **kw):
     return run_job(out, _kitti_tasks(root, fn_wrap, frames_per_shard), dataset="kitti", split="training",
-                   config={"t": 1}, prefix="kitti-training-", progress=False, log=lambda m: None, **kw)
+                   config={"t": 1}, input_root=str(root), progress=False, log=lambda m: None, **kw)
 
 
 # --- dead workers ----------------------------------------------------------------------------------
@@ -95,7 +95,7 @@ def test_sigkilled_worker_is_retried_and_output_identical(kitti_sample_root, tmp
     assert res.frames_converted == 8 and res.shards_written == 4
     clean = _run(kitti_sample_root, tmp_path / "clean")
     assert clean.executor == "in-process" and shas(tmp_path / "o") == shas(tmp_path / "clean")
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == sorted(p.name for p in (tmp_path / "clean").iterdir())
+    assert folder_keys(tmp_path / "o") == folder_keys(tmp_path / "clean")
 
 
 def test_sigkilled_worker_retries_exhausted_fails_fast_naming_the_shard(kitti_sample_root, tmp_path):
@@ -107,9 +107,11 @@ def test_sigkilled_worker_retries_exhausted_fails_fast_naming_the_shard(kitti_sa
         _run(kitti_sample_root, tmp_path / "o", lambda f: KillOnce(f, "000005", marker, always=True), workers=2,
              max_retries=1)
     assert time.monotonic() - t0 < 30
-    m = Manifest.read(tmp_path / "o")  # what finished is committed and on disk; nothing half-written
-    assert all((tmp_path / "o" / s.file).is_file() for s in m.shards)
-    assert "kitti-training-00002.parquet" not in [s.file for s in m.shards]
+    # nothing committed (a first run commits at its end); what finished is journaled and on disk, nothing half-written
+    assert not list((tmp_path / "o").glob("manifest-*.json"))
+    done = journal_entries(tmp_path / "o")
+    assert done == sorted(p.name for p in (tmp_path / "o").glob("*.parquet"))
+    assert not any(f.startswith("kitti-training-00002-") for f in done)
     assert not list((tmp_path / "o").glob("*.tmp"))
 
 
@@ -136,11 +138,11 @@ def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_
            "--frames-per-shard", "2", "--workers", "2", "--no-progress"]
     at, rc, err = signal_when_committed(cmd, out, 2, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
     assert at is not None and rc == 130 and "Traceback" not in err and "rerun with --resume" in err, err[-3000:]
-    m = Manifest.read(out)
-    assert 2 <= len(m.shards) < 24 and not list(out.glob("*.tmp"))
-    assert sorted(p.name for p in out.glob("*.parquet")) == sorted(s.file for s in m.shards)
+    done = journal_entries(out)
+    assert 2 <= len(done) < 24 and not list(out.glob("*.tmp")) and not list(out.glob("manifest-*.json"))
+    assert sorted(p.name for p in out.glob("*.parquet")) == done and not list(out.glob("*.lease"))
     s = preprocess_kitti(root, out, frames_per_shard=2, resume=True, progress=False, log=lambda m: None)
-    assert s["frames"] == 48 and s["shards_reused"] == len(m.shards)
+    assert s["frames"] == 48 and s["shards_reused"] == len(done)
 
 
 def _clean(root: Path, tmp_path: Path) -> Path:
@@ -178,7 +180,7 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
                  backend="ray")
         assert time.monotonic() - t0 < 5  # not the 7 s the other tasks would take on 2 CPUs
         time.sleep(1.5)  # a task that was not cancelled would have written its shard by now
-        listed = [e.file for e in Manifest.read(tmp_path / "rayfail").shards]
+        listed = journal_entries(tmp_path / "rayfail")
         on_disk = sorted(p.name for p in (tmp_path / "rayfail").glob("*.parquet*"))
         assert len(listed) <= 2 and on_disk == sorted(listed)
         # a Ray worker SIGKILLed mid-task: Ray's retry redoes the task; exhausted retries name the task
@@ -204,19 +206,20 @@ def test_fingerprint_margin_and_one_touched_input(kitti_sample_root, tmp_path):
     make_tree(root, kitti_sample_root, 8, copy=True)
     logs: list[str] = []
     first = preprocess_kitti(root, out, frames_per_shard=2, progress=False)
-    before = shas(out)
+    before = data_checksums(out)
     s = preprocess_kitti(root, out, frames_per_shard=2, progress=False, resume=True, log=logs.append)
     assert s["shards_reused"] == 4 and s["frames_processed"] == 0 and "reusing 4 shard(s) (8 frames)" in logs[0]
     # the statistics the workers reported equal those read back from the reused shards
     keys = ("frames", "objects", "noc_per_object", "objects_without_noc", "noc_samples")
     assert {k: first[k] for k in keys} == {k: s[k] for k in keys}
-    # one touched input file: its shard only is redone, to the same bytes
+    # one touched input file: its shard only is redone, to the same rows (its footer records the new mtime)
     v = root / "training" / "velodyne" / "000005.bin"
     os.utime(v, ns=(v.stat().st_atime_ns, v.stat().st_mtime_ns + 10**9))
     logs.clear()
     s = preprocess_kitti(root, out, frames_per_shard=2, progress=False, resume=True, log=logs.append)
-    assert s["shards_reused"] == 3 and s["frames_processed"] == 2 and shas(out) == before
+    assert s["shards_reused"] == 3 and s["frames_processed"] == 2 and data_checksums(out) == before
     assert s["resume_redone"] == {"kitti-training-00002.parquet": "input files changed (size or mtime)"}
+    assert len(list(out.glob("*.parquet"))) == 4  # the redone shard's predecessor was removed after the commit
     assert any("1 × input files changed" in line for line in logs)
     # a changed margin: everything is redone, and the report says which key changed
     logs.clear()
@@ -226,18 +229,19 @@ def test_fingerprint_margin_and_one_touched_input(kitti_sample_root, tmp_path):
 
 
 def test_fingerprint_edited_preprocessing_source_rebuilds_all(kitti_sample_root, tmp_path, monkeypatch):
-    """The real digest of a real source tree: a copy of the packages, one file of which is edited."""
+    """The real digest of real sources: a copy of the modules that shape the shards, one of which is edited."""
     copies = []
-    for d in fingerprint.package_dirs():
-        dst = tmp_path / "src" / d.name
-        shutil.copytree(d, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        copies.append(dst)
-    monkeypatch.setattr(fingerprint, "package_dirs", lambda packages=fingerprint.CODE_PACKAGES: copies)
+    for name, path in fingerprint.module_files():
+        dst = tmp_path / "src" / name
+        dst.mkdir(parents=True)
+        shutil.copyfile(path, dst / path.name)
+        copies.append((name, dst / path.name))
+    monkeypatch.setattr(fingerprint, "module_files", lambda modules=fingerprint.CODE_MODULES: copies)
     out = tmp_path / "o"
     preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False)
     s = preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False, resume=True, log=lambda m: None)
     assert s["shards_reused"] == 3
-    noc = next(c for c in copies if (c / "noc.py").exists()) / "noc.py"
+    noc = next(p for name, p in copies if name == "monojsg.preprocessing.noc")
     noc.write_text(noc.read_text() + "\n# a change to the NOC rules\n")
     logs: list[str] = []
     s = preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False, resume=True, log=logs.append)
@@ -262,22 +266,25 @@ def test_mostly_missing_split_up_front_and_no_empty_shards(kitti_sample_root, tm
     assert any("7 of 12 ids have no image_2 file" in line for line in logs)
     m = Manifest.read(tmp_path / "o")
     assert s["split"] == "mini" and s["frames"] == s["frames_processed"] == 5 and s["frames_skipped_now"] == 7
-    assert [e.file for e in m.shards] == ["kitti-mini-00000.parquet", "kitti-mini-00001.parquet"]
-    assert all(e.num_rows > 0 for e in m.shards) and not (tmp_path / "o" / "kitti-mini-00002.parquet").exists()
+    assert [e.task_key for e in m.shards] == ["kitti-mini-00000.parquet", "kitti-mini-00001.parquet"]
+    assert all(e.num_rows > 0 for e in m.shards) and not list((tmp_path / "o").glob("kitti-mini-00002*"))
     assert s["shards_empty"] == 1 and s["frames_per_s"] == pytest.approx(5 / s["wall_s"], rel=0.05)
     s2 = preprocess_kitti(root, tmp_path / "o", split="mini", frames_per_shard=4, on_error="skip", progress=False,
                           resume=True, log=lambda m: None)
     assert s2["shards_reused"] == 3 and s2["frames_processed"] == 0 and s2["frames_per_s"] is None
 
 
-def test_stale_files_of_the_job_are_deleted_others_kept(kitti_sample_root, tmp_path):
+def test_stale_temporaries_of_the_job_are_deleted_unlisted_files_kept(kitti_sample_root, tmp_path):
+    """Only this split's own temporaries are stale; an unlisted file — even with the job's prefix — is not the job's."""
     out = tmp_path / "o"
     out.mkdir()
-    for name in ("kitti-training-00099.parquet", "kitti-training-00000.parquet.tmp", "other.parquet", "notes.txt"):
+    for name in ("kitti-training-00099.parquet", "kitti-training-00000.parquet.tmp",
+                 "kitti-training-00001-0123456789ab.parquet.5f5f5f5f5f5f.tmp", "other.parquet", "notes.txt"):
         (out / name).write_bytes(b"x")
     preprocess_kitti(kitti_sample_root, out, frames_per_shard=3, progress=False)
-    assert sorted(p.name for p in out.iterdir()) == sorted(
-        [f"kitti-training-0000{i}.parquet" for i in range(3)] + ["manifest.json", "other.parquet", "notes.txt"])
+    assert folder_keys(out) == sorted([f"kitti-training-0000{i}.parquet" for i in range(3)]
+                                      + ["kitti-training-00099.parquet", "manifest-kitti-training.json", "other.parquet",
+                                         "notes.txt"])
 
 
 def test_in_process_conversion_runs_with_one_blas_thread():

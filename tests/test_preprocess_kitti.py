@@ -3,6 +3,7 @@ determinism across workers, resume after SIGKILL, the test split and the object/
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import sys
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jobs import signal_when_committed
+from jobs import committed_shards, folder_keys, shard_contents, signal_when_committed
 from monojsg.preprocessing.engine import JobError
 from monojsg.preprocessing.kitti import inspect_image, preprocess_kitti, resolve_split
 
@@ -39,8 +40,7 @@ def _replace(path: Path, data: bytes | str) -> None:
 
 
 def _shas(out: Path) -> list[tuple[str, list[str], str]]:
-    m = Manifest.read(out)
-    return [(s.file, s.frame_ids, s.sha256) for s in m.shards]
+    return shard_contents(out)
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +215,7 @@ def test_deterministic_across_workers(kitti_sample_root, tmp_path, sample_out):
     s = preprocess_kitti(kitti_sample_root, tmp_path / "w2", frames_per_shard=3, box_margin=0.2, resume=True, progress=False)
     assert s["shards_reused"] == 0
     preprocess_kitti(kitti_sample_root, tmp_path / "w2", frames_per_shard=3, progress=False)
-    shard = tmp_path / "w2" / "kitti-training-00001.parquet"
+    shard = tmp_path / "w2" / Manifest.read(tmp_path / "w2").shards[1].file
     shard.write_bytes(shard.read_bytes()[:-10])
     s = preprocess_kitti(kitti_sample_root, tmp_path / "w2", frames_per_shard=3, resume=True, progress=False)
     assert s["shards_reused"] == 2 and s["frames_processed"] == 3 and _shas(tmp_path / "w2") == _shas(sample_out[0])
@@ -228,12 +228,13 @@ def test_resume_after_sigkill(kitti_sample_root, tmp_path):
            str(tmp_path / "killed"), "--frames-per-shard", "2", "--no-progress"]
     killed_at, rc, err = signal_when_committed(cmd, tmp_path / "killed", 3)
     assert killed_at is not None and rc == -signal.SIGKILL, err[-2000:]
-    assert len(Manifest.read(tmp_path / "killed").shards) < 20  # it really was interrupted
+    assert committed_shards(tmp_path / "killed") < 20  # it really was interrupted
+    assert not list((tmp_path / "killed").glob("manifest-*.json"))  # a first run commits only at its end
     rc = cli_main(cmd[3:] + ["--resume", "--json"])
     assert rc == 0
     preprocess_kitti(root, tmp_path / "clean", frames_per_shard=2, progress=False)
     assert _shas(tmp_path / "killed") == _shas(tmp_path / "clean")
-    assert sorted(p.name for p in (tmp_path / "killed").iterdir()) == sorted(p.name for p in (tmp_path / "clean").iterdir())
+    assert folder_keys(tmp_path / "killed") == folder_keys(tmp_path / "clean")
     m = Manifest.read(tmp_path / "killed")
     assert m.summary["frames_reused"] >= 2 * killed_at and m.summary["frames"] == 40
 
@@ -276,9 +277,9 @@ def test_bad_input_with_worker_processes(bad_tree, tmp_path):
     split.write_text("000000\n000007\n000003\n")
     with pytest.raises(JobError, match=r"calib/000003\.txt: missing P2"):
         preprocess_kitti(bad_tree, tmp_path / "o", split=str(split), workers=2, frames_per_shard=1, progress=False)
-    assert not list((tmp_path / "o").glob("*.tmp"))
-    m = Manifest.read(tmp_path / "o")
-    assert all((tmp_path / "o" / s.file).is_file() for s in m.shards)
+    assert not list((tmp_path / "o").glob("*.tmp")) and not list((tmp_path / "o").glob("manifest-*.json"))
+    journal = json.loads(next((tmp_path / "o").glob("*.journal")).read_text())  # the finished shards, for --resume
+    assert sorted(e["file"] for e in journal["entries"]) == sorted(p.name for p in (tmp_path / "o").glob("*.parquet"))
     s = preprocess_kitti(bad_tree, tmp_path / "o", split=str(split), workers=2, frames_per_shard=1, progress=False,
                          on_error="skip", resume=True)
     assert s["frames"] == 2 and s["skipped"] == 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -20,6 +21,7 @@ from monojsg.schema import (
     ShardWriter,
     arrow_schema,
     check_schema_version,
+    find_manifest,
     mask_to_rle,
     records_to_table,
     rle_area,
@@ -142,9 +144,9 @@ def test_version_refusal(tmp_path):
     assert arrow_schema().metadata[SCHEMA_VERSION_KEY] == b"1"
     m = Manifest("kitti", "train", {}, "0")
     m.write(tmp_path)
-    data = json.loads((tmp_path / "manifest.json").read_text())
+    data = json.loads(Path(find_manifest(tmp_path)).read_text())
     data["schema_version"] = 7
-    (tmp_path / "manifest.json").write_text(json.dumps(data))
+    Path(find_manifest(tmp_path)).write_text(json.dumps(data))
     with pytest.raises(ShardError, match="schema version 7 is not supported"):
         Manifest.read(tmp_path)
 

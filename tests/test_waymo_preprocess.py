@@ -39,7 +39,7 @@ from monojsg.geometry.waymo import (
     waymo_box_corners,
     waymo_boxes_to_kitti,
 )
-from monojsg.schema import Manifest, ShardReader
+from monojsg.schema import Manifest, ShardReader, find_manifest
 
 SEG_A = "1000000000000000001_0000_000_0020_000"
 SEG_B = "1000000000000000002_0000_000_0020_000"
@@ -286,7 +286,7 @@ def test_missing_component_names_segment_and_component(v2_root, tmp_path):
         preprocess_waymo(root, tmp_path / "o", "training", progress=False)
     s = preprocess_waymo(root, tmp_path / "o2", "training", on_error="skip", progress=False)
     assert s["segments_skipped"] == 1 and s["segments_converted"] == 1
-    skipped = json.loads((tmp_path / "o2" / "manifest.json").read_text())["skipped"]
+    skipped = json.loads(Path(find_manifest(tmp_path / "o2")).read_text())["skipped"]
     assert skipped[0]["segment"] == SEG_B and skipped[0]["component"] == "lidar_box"
     assert not (tmp_path / "o2" / f"waymo-training-{SEG_B}.parquet").exists()
 
@@ -301,7 +301,7 @@ def test_components_disagreeing_on_frames(v2_root, tmp_path):
     s = preprocess_waymo(root, tmp_path / "o2", "training", on_error="skip", progress=False)
     man = Manifest.read(tmp_path / "o2")
     assert s["segments_skipped"] == 1 and man.skipped[0]["component"] == "vehicle_pose"
-    assert [e.file for e in man.shards] == [f"waymo-training-{SEG_B}.parquet"]
+    assert [e.task_key for e in man.shards] == [f"waymo-training-{SEG_B}.parquet"]
 
 
 def test_missing_column_and_cli_exit_code(v2_root, tmp_path, capsys):

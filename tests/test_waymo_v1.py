@@ -41,7 +41,7 @@ from monojsg.preprocessing.waymo.tfrecord import (
     write_records,
 )
 
-from monojsg.schema import Manifest, ShardReader
+from monojsg.schema import Manifest, ShardReader, find_manifest
 
 REAL = "v1/pvps_data_one_frame.tfrecord"
 REAL_SEGMENT = "1024360143612057520_3580_000_3600_000"
@@ -160,7 +160,7 @@ def test_corrupt_crc_names_segment_and_component(waymo_sample_root, tmp_path):
         preprocess_waymo(tmp_path, tmp_path / "o", "training", fmt="v1", progress=False)
     s = preprocess_waymo(tmp_path, tmp_path / "o2", "training", fmt="v1", on_error="skip", progress=False)
     assert s["segments_skipped"] == 1 and s["frames"] == 0
-    sk = json.loads((tmp_path / "o2" / "manifest.json").read_text())["skipped"][0]
+    sk = json.loads(Path(find_manifest(tmp_path / "o2")).read_text())["skipped"][0]
     assert sk["segment"] == REAL_SEGMENT and sk["component"] == "tfrecord" and Path(sk["file"]) == bad
     assert Manifest.read(tmp_path / "o2").shards == []
 

@@ -96,7 +96,7 @@ def find_manifest(root: str | os.PathLike[str], split: str | None = None, datase
     if len(cands) == 1:
         return cands[0][2]
     if not found:
-        raise ManifestNotFound(f"{r}: no manifest here (is this a 'monojsg preprocess' output folder?)")
+        raise ManifestNotFound(f"{r}: manifest not found (is this a 'monojsg preprocess' output folder?)")
     what = " ".join(x for x in (f"dataset {dataset!r}" if dataset else "", f"split {split!r}" if split else "") if x)
     if not cands:
         raise ManifestNotFound(f"{r}: no manifest of {what} here; splits present (dataset/split): {present}")
