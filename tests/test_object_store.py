@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jobs import signal_when_committed
+from jobs import committed_shards, data_checksums, signal_when_committed
 
 from monojsg import storage
 from monojsg.schema import records_to_table
@@ -88,7 +88,7 @@ def _shard_bytes(out: str) -> dict[str, bytes]:
     from monojsg.schema import Manifest
 
     m = Manifest.read(out)
-    return {e.file: storage.read_bytes(storage.join(out, e.file)) for e in m.shards}
+    return {e.task_key: storage.read_bytes(storage.join(out, e.file)) for e in m.shards}
 
 
 def test_preprocess_kitti_s3_to_s3_byte_identical(kitti_on_s3, kitti_sample_root, tmp_path):
@@ -99,12 +99,12 @@ def test_preprocess_kitti_s3_to_s3_byte_identical(kitti_on_s3, kitti_sample_root
     out = storage.join(kitti_on_s3.rsplit("/", 1)[0], "shards", "train")
     s = preprocess_kitti(kitti_on_s3, out, frames_per_shard=3, workers=2, progress=False)
     preprocess_kitti(kitti_sample_root, tmp_path / "local", frames_per_shard=3, workers=1, progress=False)
-    remote, local = _shard_bytes(out), _shard_bytes(str(tmp_path / "local"))
-    assert s["frames"] == 8 and remote == local and len(remote) == 3
-    assert [e.sha256 for e in Manifest.read(out).shards] == [e.sha256 for e in Manifest.read(tmp_path / "local").shards]
-    # nothing but the shards and the manifest under the prefix (no temporary objects)
+    remote = _shard_bytes(out)
+    # the same rows, byte for byte (the footers differ: each records its inputs' mtimes, an upload's and a file's)
+    assert s["frames"] == 8 and len(remote) == 3 and data_checksums(out) == data_checksums(tmp_path / "local")
+    # nothing but the shards and the manifest under the prefix (no temporary objects, no lease, no journal)
     names = sorted(f.rsplit("/", 1)[1] for f in storage.list_files(out))
-    assert names == sorted([*remote, "manifest.json"])
+    assert names == sorted([e.file for e in Manifest.read(out).shards] + ["manifest-kitti-training.json"])
     assert ShardReader(out).frame_ids == ShardReader(tmp_path / "local").frame_ids
 
 
@@ -119,8 +119,7 @@ def test_preprocess_waymo_v2_from_s3_equals_local(s3_env, tmp_path):
     out = storage.join(bucket, "waymo-shards")
     preprocess_waymo(root, out, "training", workers=1, progress=False)
     preprocess_waymo(tmp_path / "v2", tmp_path / "local", "training", workers=1, progress=False)
-    remote, local = _shard_bytes(out), _shard_bytes(str(tmp_path / "local"))
-    assert remote == local and len(remote) == 1
+    assert len(_shard_bytes(out)) == 1 and data_checksums(out) == data_checksums(tmp_path / "local")
 
 
 def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, tmp_path):
@@ -147,7 +146,7 @@ def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, 
            "--frames-per-shard", "2", "--workers", "1", "--no-progress"]
     killed_at, rc, err = signal_when_committed(cmd, out, 2)
     assert killed_at is not None and rc == -signal.SIGKILL, err[-2000:]
-    assert len(Manifest.read(out).shards) < 12
+    assert committed_shards(out) < 12 and not any(u.endswith(".json") for u in storage.list_files(out))
     res = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     preprocess_kitti(root, tmp_path / "clean", frames_per_shard=2, progress=False)
@@ -155,7 +154,7 @@ def test_preprocess_kitti_resume_after_sigkill_on_s3(s3_env, kitti_sample_root, 
     m = Manifest.read(out)
     assert m.summary["frames_reused"] >= 2 * killed_at and m.summary["frames"] == 24
     names = sorted(f.rsplit("/", 1)[1] for f in storage.list_files(out))
-    assert names == sorted([e.file for e in m.shards] + ["manifest.json"])
+    assert names == sorted([e.file for e in m.shards] + ["manifest-kitti-training.json"])
 
 
 def test_report_viz_and_eval_read_s3_shards(s3_env, kitti_sample_root, tmp_path):

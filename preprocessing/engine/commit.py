@@ -306,7 +306,6 @@ class Committer:
         self.commit_s += t1 - t0
         self.commits += 1
         self._dirty = False
-        checkpoint("shard_journaled")
 
     def flush(self, force: bool = True) -> None:
         """Rewrite the journal if anything changed (``force=False``: unless the last rewrite was too recent)."""
@@ -314,6 +313,7 @@ class Committer:
             return
         if force or time.perf_counter() - self._last_at >= COMMIT_SPACING * self._last_cost:
             self._write_journal()
+            checkpoint("shard_journaled")
 
     def draft(self) -> Manifest:
         """The manifest this job commits: its plan's shards in order (plus, for a partial plan, the rest of the old one)."""
