@@ -47,7 +47,6 @@ from monojsg.geometry.transforms import transform_points_columns
 from monojsg.schema import SCHEMA_VERSION, FrameRecord, object_fields, safe_name
 
 from ..engine import ON_ERROR_CHOICES, JobError, JobResult, job_summary, plan_frame_shards, run_job, summarize_shards
-from ..engine.fingerprint import relative_name
 from ..engine.job import format_causes
 from ..noc import DEFAULT_MARGIN, GROUND_CLEARANCE, NEAR_PLANE, build_noc_targets
 
@@ -424,7 +423,7 @@ def preprocess_kitti(
     config = {  # nothing location-dependent: a moved tree keeps its fingerprints
         "dataset": "kitti",
         "split": sp.name,
-        "split_source": relative_name(sp.source, root),
+        "split_source": sp.source.replace(storage.join(root, "x")[:-1], ""),  # paths under the root, relative
         "folder": os.path.basename(sp.folder.rstrip("/")),
         "labelled": sp.labelled,
         "box_margin": float(box_margin),
