@@ -389,3 +389,23 @@ def test_waymo_shards_through_the_loader(v2_root, tmp_path):
         assert batch["image"].shape[1:] == (3, *cfg.input_size) and batch["image"].dtype == torch.float32
         seen += list(batch["frame_id"])
     assert sorted(seen) == sorted(reader.frame_ids)
+
+
+def test_frame_stride_reads_only_the_row_groups_of_the_converted_frames(tmp_path):
+    """The reader's own byte counter: with one frame per row group (the layout waymo-open-dataset#841 asks for)
+    a stride of 3 reads about a third of the bytes; with one row group per file nothing can be skipped."""
+    from monojsg.preprocessing.waymo.v2 import SegmentReader
+
+    read = {}
+    for rgf in (1, 0):
+        root = tmp_path / f"v2-{rgf}"
+        write_synthetic_segment(root, "training", "segR", SyntheticConfig(num_frames=9, row_group_frames=rgf, quirks=True))
+        for k in (1, 3):
+            r = SegmentReader(root, "training", "segR")
+            frames = list(r.frames(k))
+            assert len(frames) == (9 + k - 1) // k
+            read[rgf, k] = r.bytes_read
+    assert read[1, 3] < 0.55 * read[1, 1]
+    assert read[0, 3] > 0.9 * read[0, 1]
+    s = preprocess_waymo(tmp_path / "v2-1", tmp_path / "o", "training", frame_stride=3, progress=False)
+    assert s["input_mb_read"] == round(read[1, 3] / 2**20, 3) and s["input_mb_read_per_frame"] > 0

@@ -72,6 +72,7 @@ MACHINERY_MODULES = (
     "monojsg",
     "monojsg.preprocessing.engine.commit",
     "monojsg.preprocessing.engine.executors",
+    "monojsg.preprocessing.engine.faults",
     "monojsg.preprocessing.engine.fingerprint",
     "monojsg.preprocessing.engine.job",
     "monojsg.preprocessing.engine.lease",

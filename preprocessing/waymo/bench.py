@@ -6,8 +6,10 @@ per-pixel TOP poses, 1920×1280 FRONT JPEGs, 199 frames by default) with
 fresh worker process (so the peak RSS is the worker's own), and checks every NOC sample of the
 shards: ``R_y(ry)·diag(l/2, h/2, w/2)·noc + centre`` projected with ``P2`` must land within
 0.01 px of ``noc_uv``. Reports frames/s and peak RSS per worker (target ≤ 4 GB), the bytes the
-worker read per converted frame (``rchar`` of ``/proc/self/io``: what an object store would serve)
-and the check — the inputs of the cluster cost model in ``docs/waymo.md``.
+v2 reader read per converted frame (its own counter of the bytes it asked of the segment's files:
+what an object store would serve; ``rchar`` of ``/proc/self/io`` beside it) and the check — the
+inputs of the cluster cost model in ``docs/waymo.md``. Several ``frame_strides`` convert the same
+segment once each, so the bytes per converted frame can be compared across strides.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ REPROJECTION_TOL_PX = 0.01
 BENCH_SEGMENT = "9000000000000000000_0000_000_0020_000"
 
 
-def _convert(root: str, out: str, split: str, stride: int) -> dict[str, Any]:
+def _convert(root: str, out: str, split: str, stride: int) -> dict[str, Any]:  # noqa: D103 - runs in the worker
     from .job import preprocess_waymo
 
     return preprocess_waymo(root, out, split, frame_stride=stride, workers=1, progress=False, log=lambda m: None)
@@ -58,34 +60,49 @@ def reprojection_check(out_dir: str | Path) -> dict[str, Any]:
             "ok": worst_px <= REPROJECTION_TOL_PX}
 
 
-def run_benchmark(frames: int = 199, frame_stride: int = 1, work_dir: str | Path | None = None,
-                  full_size: bool = True, keep: bool = False) -> dict[str, Any]:
-    """Generate, convert, check; returns the figures (see the module docstring)."""
+def run_benchmark(frames: int = 199, frame_stride: int | tuple[int, ...] = 1, work_dir: str | Path | None = None,
+                  full_size: bool = True, keep: bool = False, row_group_frames: int = 1) -> dict[str, Any]:
+    """Generate, convert (once per stride), check; returns the figures (see the module docstring).
+
+    ``row_group_frames``: frames per row group of the synthetic files (0: one row group per file).
+    With several strides, ``runs`` holds one row per stride and the top-level figures are the first's.
+    """
+    strides = (frame_stride,) if isinstance(frame_stride, int) else tuple(frame_stride)
     base = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="monojsg-bench-waymo-"))
-    root, out = base / "v2", base / "shards"
-    shutil.rmtree(out, ignore_errors=True)
-    cfg = SyntheticConfig.full_size(num_frames=frames) if full_size else SyntheticConfig(num_frames=frames)
+    root = base / "v2"
+    cfg = (SyntheticConfig.full_size(num_frames=frames, row_group_frames=row_group_frames) if full_size
+           else SyntheticConfig(num_frames=frames, row_group_frames=row_group_frames))
     t0 = time.perf_counter()
     write_synthetic_segment(root, "validation", BENCH_SEGMENT, cfg)
     gen_s = time.perf_counter() - t0
     input_bytes = sum(p.stat().st_size for p in (root / "validation").rglob("*.parquet"))
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        summary = pool.apply(_convert, (str(root), str(out), "validation", frame_stride))
-    check = reprojection_check(out)
-    res = {
-        "frames_in_segment": frames,
+    runs = []
+    for stride in strides:
+        out = base / f"shards-stride{stride}"
+        shutil.rmtree(out, ignore_errors=True)
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(1) as pool:
+            summary = pool.apply(_convert, (str(root), str(out), "validation", stride))
+        runs.append(_figures(summary, stride, input_bytes, reprojection_check(out)))
+    res = {**runs[0], "runs": runs, "frames_in_segment": frames, "lidars": {k: list(v[:2]) for k, v in cfg.lidars.items()},
+           "image_size": list(cfg.image_size), "input_mb": round(input_bytes / 2**20, 1), "generate_s": round(gen_s, 1),
+           "row_group_frames": row_group_frames, "work_dir": str(base)}
+    if not keep and work_dir is None:
+        shutil.rmtree(base, ignore_errors=True)
+    return res
+
+
+def _figures(summary: dict[str, Any], stride: int, input_bytes: int, check: dict[str, Any]) -> dict[str, Any]:
+    return {
         "frames_converted": summary["frames"],
-        "lidars": {k: list(v[:2]) for k, v in cfg.lidars.items()},
-        "image_size": list(cfg.image_size),
-        "input_mb": round(input_bytes / 2**20, 1),
-        "generate_s": round(gen_s, 1),
         "convert_wall_s": summary["wall_s"],
-        "frame_stride": frame_stride,
+        "frame_stride": stride,
         "frames_per_s_per_worker": summary["frames_per_s_per_worker"],
-        # what a worker reads of the segment's files per converted frame (the bucket read volume when
-        # the files are in an object store; the reader projects columns and streams the range images)
-        "read_mb_per_frame": summary.get("read_mb_per_frame"),
+        # what the v2 reader read of the segment's files per converted frame, by its own counter (the
+        # bucket read volume when the files are in an object store: column projection, streamed range
+        # images, only the row groups of the converted frames); the process's rchar beside it
+        "read_mb_per_frame": summary.get("input_mb_read_per_frame"),
+        "rchar_mb_per_frame": summary.get("read_mb_per_frame"),
         "input_mb_per_frame": round(input_bytes / 2**20 / max(1, summary["frames"]), 2),
         "time_s": summary.get("time_s", {}),
         "peak_rss_mb_per_worker": summary["peak_rss_mb_per_worker"],
@@ -93,25 +110,33 @@ def run_benchmark(frames: int = 199, frame_stride: int = 1, work_dir: str | Path
         "rss_ok": summary["peak_rss_mb_per_worker"] is not None and summary["peak_rss_mb_per_worker"] <= RSS_TARGET_MB,
         "objects": summary["objects"],
         "noc_check": check,
-        "work_dir": str(base),
     }
-    if not keep and work_dir is None:
-        shutil.rmtree(base, ignore_errors=True)
-    return res
 
 
 def format_result(r: dict[str, Any]) -> str:
-    c = r["noc_check"]
-    return "\n".join([
+    layout = ("one row group per file" if not r["row_group_frames"]
+              else f"{r['row_group_frames']} frame(s) per row group")
+    lines = [
         f"synthetic v2 segment: {r['frames_in_segment']} frames, lidars {r['lidars']}, image {r['image_size']}, "
-        f"{r['input_mb']} MB on disk (generated in {r['generate_s']} s)",
-        f"converted {r['frames_converted']} frames (--frame-stride {r['frame_stride']}) in {r['convert_wall_s']} s: "
-        f"{r['frames_per_s_per_worker']} frames/s per worker",
-        f"peak RSS per worker: {r['peak_rss_mb_per_worker']} MB (target <= {r['rss_target_mb']:.0f} MB: "
-        f"{'ok' if r['rss_ok'] else 'OVER'})",
-        f"read per converted frame: {r['read_mb_per_frame']} MB (segment files: {r['input_mb_per_frame']} MB per "
-        "converted frame)",
-        f"NOC reprojection over {c['noc_samples']} samples: max {c['max_reprojection_px']:.2e} px, depth "
-        f"{c['max_depth_error_m']:.2e} m ({'ok' if c['ok'] else 'FAILED'}, tolerance {REPROJECTION_TOL_PX} px)",
-        f"objects: {r['objects']}",
-    ])
+        f"{r['input_mb']} MB on disk, {layout} (generated in {r['generate_s']} s)",
+    ]
+    for run in r["runs"]:
+        c = run["noc_check"]
+        lines += [
+            f"--frame-stride {run['frame_stride']}: converted {run['frames_converted']} frames in "
+            f"{run['convert_wall_s']} s, {run['frames_per_s_per_worker']} frames/s per worker",
+            f"  read per converted frame: {run['read_mb_per_frame']} MB (the reader's byte counter; rchar "
+            f"{run['rchar_mb_per_frame']} MB; the segment's files: {run['input_mb_per_frame']} MB per converted frame)",
+            f"  peak RSS per worker: {run['peak_rss_mb_per_worker']} MB (target <= {run['rss_target_mb']:.0f} MB: "
+            f"{'ok' if run['rss_ok'] else 'OVER'})",
+            f"  NOC reprojection over {c['noc_samples']} samples: max {c['max_reprojection_px']:.2e} px, depth "
+            f"{c['max_depth_error_m']:.2e} m ({'ok' if c['ok'] else 'FAILED'}, tolerance {REPROJECTION_TOL_PX} px)",
+        ]
+    if len(r["runs"]) > 1 and r["runs"][0]["read_mb_per_frame"]:
+        base = r["runs"][0]
+        for run in r["runs"][1:]:
+            lines.append(f"read per converted frame at --frame-stride {run['frame_stride']}: "
+                         f"{run['read_mb_per_frame'] / base['read_mb_per_frame']:.2f}x that of --frame-stride "
+                         f"{base['frame_stride']}")
+    lines.append(f"objects: {r['objects']}")
+    return "\n".join(lines)

@@ -277,6 +277,7 @@ class SegmentReader:
         self.returns = tuple(returns)
         self.paths: dict[str, str] = {}
         self._read_counter = [0]
+        self._metadata: dict[str, pq.FileMetaData] = {}
         for comp in REQUIRED + OPTIONAL:
             p = component_path(root, split, comp, segment)
             if storage.stat(p) is not None:
@@ -299,9 +300,13 @@ class SegmentReader:
         except OSError as exc:
             raise self._err(comp, f"cannot be opened ({exc})", "io") from None
         try:
+            md = self._metadata.get(comp)  # each footer is read once per segment
             if streamed:
-                return pq.ParquetFile(source, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
-            return pq.ParquetFile(source)
+                pf = pq.ParquetFile(source, metadata=md, buffer_size=STREAM_BUFFER_BYTES, pre_buffer=False)
+            else:
+                pf = pq.ParquetFile(source, metadata=md)
+            self._metadata[comp] = pf.metadata
+            return pf
         except pa.ArrowInvalid as exc:
             raise self._err(comp, f"not a readable Parquet file ({exc})") from None
         except OSError as exc:
