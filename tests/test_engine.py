@@ -191,6 +191,11 @@ def test_identical_shards_local_1_2_workers_and_ray(kitti_sample_root, tmp_path)
         with pytest.raises(JobError, match=r"shard kitti-training-00002\.parquet .*Ray worker died.*--max-retries 0"):
             _run(kitti_sample_root, tmp_path / "raykill2",
                  lambda f: KillOnce(f, "000004", tmp_path / "k2", always=True), backend="ray", max_retries=0)
+        # ... and under --on-error skip its frames are recorded as skipped (cause worker) and the job goes on
+        res = _run(kitti_sample_root, tmp_path / "raykill3", lambda f: KillOnce(f, "000004", tmp_path / "k2", always=True),
+                   backend="ray", max_retries=0, on_error="skip")
+        assert res.frames_converted == 6 and res.skipped_by_cause == {"data": 0, "io": 0, "worker": 2}
+        assert {s["frame_id"] for s in Manifest.read(tmp_path / "raykill3").skipped} == {"000004", "000005"}
     finally:
         ray.shutdown()
     assert s["executor"] == "ray" and sw["executor"] == "ray"

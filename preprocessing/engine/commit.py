@@ -263,14 +263,14 @@ class Committer:
 
     def remove_temporaries(self) -> list[str]:
         """Delete the temporaries of this split's shards left by dead jobs (the lease is ours: nobody writes them)."""
-        stem = _name(self.manifest_uri)
+        stem = _name(self.manifest_uri)[: -len("json")]  # manifest-kitti-train.: its manifest's, journal's, lease's
         deleted = []
         for uri, _key, tmp in self.our_files():
             if tmp:
                 storage.delete(uri)
                 deleted.append(_name(uri))
         for uri in storage.list_files(self.out_dir, suffix=".tmp"):
-            if _name(uri).startswith(stem + ".") or _name(uri).startswith(_name(self.journal_uri) + "."):
+            if _name(uri).startswith(stem):
                 storage.delete(uri)
                 deleted.append(_name(uri))
         checkpoint("temporaries_removed")
