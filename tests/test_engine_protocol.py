@@ -45,6 +45,15 @@ def tree(kitti_sample_root, tmp_path):
     return _tree(kitti_sample_root, tmp_path / "k")
 
 
+@pytest.fixture(params=["local", "s3"])
+def out_dir(request, tmp_path) -> str:
+    """An output folder on disk, or under a fresh bucket of the local S3 server."""
+    if request.param == "s3":
+        _, bucket = request.getfixturevalue("s3_env")
+        return storage.join(bucket, "o")
+    return str(tmp_path / "o")
+
+
 def _kitti(root, out, **kw):
     kw.setdefault("frames_per_shard", 1)
     return preprocess_kitti(root, out, progress=False, log=kw.pop("log", lambda m: None), **kw)
@@ -147,13 +156,8 @@ def test_two_splits_in_one_s3_folder(s3_env, tree):
 # --- an unreadable or corrupt manifest changes nothing ---------------------------------------------
 
 
-@pytest.mark.parametrize("store", ["local", "s3"])
-def test_unreadable_manifest_is_an_error_and_changes_nothing(tree, tmp_path, monkeypatch, request, store):
-    if store == "s3":
-        _, bucket = request.getfixturevalue("s3_env")
-        out = storage.join(bucket, "o")
-    else:
-        out = str(tmp_path / "o")
+def test_unreadable_manifest_is_an_error_and_changes_nothing(tree, out_dir, monkeypatch):
+    out = out_dir
     _kitti(tree, out)
     before = _state(out)
     real = storage.read_versioned
@@ -186,7 +190,6 @@ def test_corrupt_manifest_is_refused_then_rebuilt_from_the_footers(tree, tmp_pat
     assert s["shards_reused"] == 4 and s["frames_processed"] == 0 and shard_contents(out) == contents
     # a shard whose data no longer matches the checksum in its footer is not trusted: it is redone
     mf.write_text("{")
-    first = out / Manifest.read(out).shards[0].file if False else None  # noqa: F841 - the manifest is unreadable now
     victim = sorted(out.glob("kitti-training-00000-*.parquet"))[0]
     data = bytearray(victim.read_bytes())
     data[100] ^= 0xFF
@@ -283,13 +286,8 @@ def _write_lease(out: str, **holder) -> str:
     return uri
 
 
-@pytest.mark.parametrize("store", ["local", "s3"])
-def test_second_job_is_refused_naming_the_holder(tree, tmp_path, request, store, capsys):
-    if store == "s3":
-        _, bucket = request.getfixturevalue("s3_env")
-        out = storage.join(bucket, "o")
-    else:
-        out = str(tmp_path / "o")
+def test_second_job_is_refused_naming_the_holder(tree, out_dir, capsys):
+    out = out_dir
     _write_lease(out)  # a live job of this process
     with pytest.raises(LeaseHeld, match=r"kitti/training is being written by job feedfacecafe \(pid \d+ on .*"
                                         r"last heartbeat \d+ s ago.*--break-lease"):
@@ -303,13 +301,8 @@ def test_second_job_is_refused_naming_the_holder(tree, tmp_path, request, store,
     assert Manifest.read(out).num_frames == 4 and not [u for u in storage.list_files(out) if u.endswith(".lease")]
 
 
-@pytest.mark.parametrize("store", ["local", "s3"])
-def test_dead_jobs_lease_is_taken_over(tree, tmp_path, request, store):
-    if store == "s3":
-        _, bucket = request.getfixturevalue("s3_env")
-        out = storage.join(bucket, "o")
-    else:
-        out = str(tmp_path / "o")
+def test_dead_jobs_lease_is_taken_over(tree, out_dir):
+    out = out_dir
     _write_lease(out, host="another-host", heartbeat=time.time() - 600)  # expired
     logs: list[str] = []
     _kitti(tree, out, log=logs.append)

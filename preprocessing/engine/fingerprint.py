@@ -34,6 +34,7 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import json
+import sys
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -87,14 +88,37 @@ REMOTE_STAT_THREADS = 32
 FINGERPRINT_MODES = ("stat", "content")
 
 
+def _package_dir(package: str) -> Path:
+    mod = sys.modules.get(package)
+    if mod is not None and getattr(mod, "__path__", None):
+        return Path(next(iter(mod.__path__)))
+    parent, _, leaf = package.rpartition(".")
+    if not parent:
+        spec = importlib.util.find_spec(package)
+        if spec is None or not spec.submodule_search_locations:
+            raise ImportError(f"{package}: not a package")
+        return Path(next(iter(spec.submodule_search_locations)))
+    return _package_dir(parent) / leaf
+
+
 def module_files(modules: Sequence[str] = CODE_MODULES) -> list[tuple[str, Path]]:
-    """``(module, source file)`` of each module (as imported)."""
+    """``(module, source file)`` of each module, found without importing it (a KITTI job does not load
+    the Waymo converter to fingerprint it)."""
     out = []
     for name in modules:
-        spec = importlib.util.find_spec(name)
-        if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+        mod = sys.modules.get(name)
+        path = Path(mod.__file__) if mod is not None and getattr(mod, "__file__", None) else None
+        if path is None:
+            parent, _, leaf = name.rpartition(".")
+            try:
+                base = _package_dir(parent)
+            except ImportError:
+                base = None
+            path = next((p for p in ((base / f"{leaf}.py"), (base / leaf / "__init__.py")) if p.is_file()),
+                        None) if base is not None else None
+        if path is None or path.suffix != ".py":
             raise ImportError(f"{name}: no Python source found")
-        out.append((name, Path(spec.origin)))
+        out.append((name, path))
     return out
 
 
