@@ -25,6 +25,7 @@ checkpoints (the refinement itself is not run). Writes --json if given.
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("checkpoint", metavar="CKPT", help="checkpoint written by `monojsg train`")
     p.add_argument("--shards", required=True, help="shard directory with labels and lidar NOC (e.g. the val split)")
+    p.add_argument("--split", default=None, help="the split to read when the directory holds several")
     p.add_argument("--noc-stride", type=int, default=1, help="stride of the GT NOC cells (1: per pixel; 4: the NOC head's cells)")
     p.add_argument("--top-k", type=int, default=20, help="detections per image (as the refinement's top-K)")
     p.add_argument("--span", type=float, default=8.0, help="candidate depths within +- SPAN m of the proposal depth")
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         # the model reads only the image and calibration; the NOC targets come at --noc-stride
         loader = LoaderConfig.from_dict({**dict(cfg.data.loader), "noc_stride": args.noc_stride})
-        frames = ShardFrames(args.shards, loader, augment=False)
+        frames = ShardFrames(args.shards, loader, augment=False, split=args.split)
         report = CeilingReport(args.span, args.step, iou_threshold=args.match_iou)
     except (ShardError, FileNotFoundError, ValueError) as exc:
         print(f"error: {args.shards}: {exc}", file=sys.stderr)

@@ -208,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
             cfg.data.val_shards = val_shards
             loader = build_loader(cfg, "val", DistInfo())
             if gt is None:
-                gt = ground_truth_from_shards(val_shards)
+                gt = ground_truth_from_shards(val_shards, split=cfg.data.val_split)
             torch.manual_seed(args.seed)  # the evaluation's NOC noise draws
             res = evaluate_refinement(model, loader, torch.device("cpu"), cfg.model.classes, gt,
                                       max_frames=args.max_val_frames)  # fmt: skip

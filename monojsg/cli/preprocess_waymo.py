@@ -74,8 +74,11 @@ def format_summary(s: dict) -> str:
         f"wall {s['wall_s']:.1f} s, {s['frames_per_s']} frames/s of converted frames ({s['frames_per_s_per_worker']} "
         f"per worker, {s['executor']} x{s['workers']}), peak RSS per worker {s['peak_rss_mb_per_worker']} MB",
     ]
+    by = s.get("skipped_by_cause", {})
+    lines.append(f"skipped: {len(s.get('skipped', []))} (data {by.get('data', 0)}, io {by.get('io', 0)}, "
+                 f"worker {by.get('worker', 0)}); read {s.get('input_mb_read_per_frame')} MB per converted frame")
     for sk in s.get("skipped", []):
-        lines.append(f"skipped: {sk['reason']}")
+        lines.append(f"  [{sk.get('cause', 'data')}] {sk['reason']}")
     return "\n".join(lines)
 
 
