@@ -63,3 +63,25 @@ def test_cli_train_reports_config_errors(tmp_path, capsys):
     assert main(["train", "synth", "--work-dir", str(tmp_path), "--set", f"data.train_shards={tmp_path / 'none'}",
                  "data.val_shards=null"]) == 2  # fmt: skip
     assert str(tmp_path / "none") in capsys.readouterr().err
+
+
+def test_cli_train_on_train_and_val_in_one_folder(tiny_shards, tmp_path, capsys):
+    """data.train_split / data.val_split pick the splits of a folder that holds both."""
+    from monojsg.schema import Manifest
+
+    both = tmp_path / "both"
+    both.mkdir()
+    for split in ("train", "val"):
+        m = Manifest.read(tiny_shards / split)
+        for e in m.shards:
+            (both / f"{split}-{e.file}").symlink_to(tiny_shards / split / e.file)
+            e.file = f"{split}-{e.file}"
+        m.split = split
+        m.write(both)
+    args = [a.replace(str(tiny_shards / "train"), str(both)).replace(str(tiny_shards / "val"), str(both))
+            for a in _args(tiny_shards, tmp_path / "run", "train.max_iters=1")]
+    assert main(args) != 0
+    assert "holds several splits (synthetic/train, synthetic/val)" in capsys.readouterr().err
+    assert main(args + ["data.train_split=train", "data.val_split=val"]) == 0
+    log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r for r in log if any(k.startswith("val/") for k in r)][-1]["val/frames"] == 2
