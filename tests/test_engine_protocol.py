@@ -18,22 +18,23 @@ import time
 from pathlib import Path
 
 import pytest
-from jobs import data_checksums, folder_keys, journal_entries, shard_contents
 from monojsg.preprocessing.engine import JobError, LeaseHeld, LeaseLost, PreviousStateError, fingerprint
 from monojsg.preprocessing.engine.faults import FAULT_ENV, FAULT_EXIT_CODE, STEPS
 from monojsg.preprocessing.engine.lease import Lease
 from monojsg.preprocessing.kitti import preprocess_kitti
-from test_engine import KillOnce, make_tree
+from test_engine import KillOnce
 
 from monojsg import storage
 from monojsg.cli import main as cli_main
 from monojsg.schema import Manifest, ShardError, ShardReader
+from monojsg.testing.jobs import data_checksums, folder_keys, journal_entries, shard_contents
+from monojsg.testing.kitti_tree import repeated_kitti_tree
 
 LABEL_000001 = "training/label_2/000001.txt"
 
 
 def _tree(kitti_sample_root: Path, dst: Path, n: int = 4) -> Path:
-    make_tree(dst, kitti_sample_root, n, copy=True)
+    repeated_kitti_tree(kitti_sample_root, dst, n, copy=True)
     (dst / "ImageSets").mkdir()
     (dst / "ImageSets" / "train.txt").write_text("000000\n000001\n")
     (dst / "ImageSets" / "val.txt").write_text("000002\n000003\n")
@@ -203,7 +204,9 @@ def test_corrupt_manifest_is_refused_then_rebuilt_from_the_footers(tree, tmp_pat
 
 
 def test_segments_subset_keeps_the_other_segments(tmp_path):
-    from monojsg.preprocessing.waymo import SyntheticConfig, preprocess_waymo, write_synthetic_segment
+    from monojsg.preprocessing.waymo import preprocess_waymo
+
+    from monojsg.synth.waymo import SyntheticConfig, write_synthetic_segment
 
     root, out = tmp_path / "v2", tmp_path / "o"
     segs = [f"100000000000000000{i}_0000_000_0020_000" for i in range(3)]

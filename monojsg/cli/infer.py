@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from monojsg.cli.args import add_device, add_overrides, add_progress, add_threads, apply_threads
+
 HELP = "run a trained model over shards: KITTI result files per frame and a timing summary"
 DESCRIPTION = """\
 Run a checkpoint of `monojsg train` (stage 1 or stage 2) over a shard directory and write one KITTI
@@ -30,15 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the split to read when the directory holds several (train and val written into one folder)")
     parser.add_argument("--out-dir", required=True, help="where the result files and timing.json go")
     parser.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value of the checkpoint (repeatable), e.g. model.refine.top_k=50")
+    add_overrides(parser, "override a config value of the checkpoint, e.g. model.refine.top_k=50")
     parser.add_argument("--batch-size", type=int, default=1, help="images per forward pass (timing: use 1)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 … or auto")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    add_device(parser)
+    add_threads(parser)
     parser.add_argument("--warmup", type=int, default=1, help="batches left out of the timing statistics")
     parser.add_argument("--resume", action="store_true", help="skip frames whose result file already exists")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    add_progress(parser)
     parser.add_argument("--depth-report", action="store_true",
                         help="also write R/depth_report.json: for the proposals matched to a GT (2D IoU >= "
                              "--match-iou), |depth error| before (proposal depth) and after refinement "
@@ -80,13 +81,13 @@ def run(args: argparse.Namespace) -> int:
 
     from monojsg.datasets import ShardFrames, collate
     from monojsg.datasets.config import LoaderConfig
+    from monojsg.diagnostics.test_time import from_config
     from monojsg.geometry import write_kitti_label
     from monojsg.models import build_model
     from monojsg.schema import ShardError
     from monojsg.train.checkpoint import CheckpointError, load_model_weights, open_checkpoint
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     try:
         # The checkpoint's resolved config + --set overrides, validated by the trainer's own loader.
@@ -102,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
     if args.no_refine:
         cfg.model.refine.enabled = False
     refine = cfg.model.refine.enabled
-    model = build_model(cfg.model)
+    try:
+        model = build_model(cfg.model, from_config(cfg.model.refine))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     report = load_model_weights(model, ckpt["model"], args.checkpoint)
     if refine and any(k.startswith("refiner.") for k in report["missing"]):
         print(f"warning: {args.checkpoint} has no trained refinement weights (stage-1 checkpoint?)", file=sys.stderr)
@@ -126,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         if not refine:
             print("error: --depth-report needs the refinement (a stage-2 checkpoint, without --no-refine)", file=sys.stderr)
             return 2
-        from monojsg.models.refine_eval import DepthReport
+        from monojsg.diagnostics.refine_eval import DepthReport
 
         depth_rep = DepthReport(cfg.model.refine.num_candidates, cfg.model.classes, args.match_iou)
 
@@ -207,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out_dir / "timing.json")
     if depth_rep is not None:
-        from monojsg.models.refine_eval import format_depth_report
+        from monojsg.diagnostics.refine_eval import format_depth_report
 
         rep = {"checkpoint": str(args.checkpoint), "shards": str(args.shards), "overrides": list(args.overrides),
                "noc_source": cfg.model.refine.noc_source, "noc_noise": cfg.model.refine.noc_noise,

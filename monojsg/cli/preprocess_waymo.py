@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from monojsg.cli.engine_options import INTERRUPTED, add_engine_arguments, engine_kwargs
+from monojsg.cli.args import INTERRUPTED, add_job_arguments, job_kwargs
 
 HELP = "turn Waymo Open Dataset segments (v2 Parquet, or v1 TFRecord without TensorFlow) into Parquet shards"
 DESCRIPTION = (
@@ -27,25 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root-path", required=True,
                    help="v2: folder holding <split>/<component>/<segment>.parquet; v1: folder of *.tfrecord "
                         "segments (or of <split>/*.tfrecord)")
-    p.add_argument("--out-dir", required=True,
-                   help="output folder (or URI) for the shards and the split's manifest; any number of splits and "
-                        "datasets may share one")
     p.add_argument("--split", default="training", help="training | validation | testing")
     p.add_argument("--format", dest="fmt", choices=("v2", "v1"), default="v2", help="input format")
     p.add_argument("--frame-stride", type=int, default=1,
                    help="keep every N-th frame of a segment in time order (the paper: 3 for training, 1 for validation)")
     p.add_argument("--camera", default="FRONT", help="camera: FRONT, FRONT_LEFT, FRONT_RIGHT, SIDE_LEFT, SIDE_RIGHT")
-    p.add_argument("--workers", type=int, default=1,
-                   help="1: convert in this process; N: N segments in parallel (processes, or the CPUs of a local Ray "
-                        "instance); output does not depend on it")
-    p.add_argument("--max-retries", type=int, default=1,
-                   help="retries of a segment whose worker died (OOM kill, crash) before the job fails naming it")
-    p.add_argument("--resume", action="store_true",
-                   help="reuse shards whose fingerprint matches (config, code, schema version, the segment's files' "
-                        "sizes and mtimes); prints what is reused and why the rest is redone")
-    p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
-                   help="bad segment: stop with a non-zero exit code naming segment and component, or record it "
-                        "as skipped in the manifest and go on")
     p.add_argument("--box-margin", type=float, default=DEFAULT_MARGIN,
                    help="total enlargement of each box dimension for the NOC in-box test, metres (as KITTI)")
     p.add_argument("--returns", default="1,2", help="range-image returns to use: 1 or 1,2")
@@ -53,13 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drop boxes with fewer lidar points (Waymo's num_lidar_points_in_box)")
     p.add_argument("--no-lidar-column", action="store_true", help="leave the optional lidar_xyz column null")
     p.add_argument("--segments", default=None, help="comma-separated segment names to convert (default: all)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local processes, or one Ray task per segment (needs 'pip install monojsg[ray]')")
-    p.add_argument("--ray-address", default=None,
-                   help="address of a running Ray cluster for --backend ray (default: start a local Ray instance)")
-    add_engine_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_job_arguments(p, "segment", "the segment's files'")
 
 
 def format_summary(s: dict) -> str:
@@ -107,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             max_retries=args.max_retries,
             segments=None if args.segments is None else [s for s in args.segments.split(",") if s],
             progress=not args.no_progress,
-            **engine_kwargs(args),
+            **job_kwargs(args),
         )
     except (DataFormatError, JobError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
