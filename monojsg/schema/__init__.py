@@ -47,7 +47,7 @@ from monojsg.schema.manifest import (
     safe_name,
     shard_folder,
 )
-from monojsg.schema.reader import ShardReader, check_schema_version, open_shard
+from monojsg.schema.reader import ShardReader, check_schema_version, open_shard, opened_shard
 from monojsg.schema.writer import SHARD_INFO_KEY, ShardWriter, read_shard_info, sha256_file, write_shard
 
 __all__ = [
@@ -82,6 +82,7 @@ __all__ = [
     "object_fields",
     "open_shard",
     "read_shard_info",
+    "opened_shard",
     "records_to_table",
     "rle_area",
     "rle_to_mask",
