@@ -13,7 +13,6 @@ one the worker needs now (pyarrow releases the GIL while it decompresses).
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import threading
@@ -76,46 +75,11 @@ class ShardFile:
 @dataclass
 class ReadStats:
     """What one process read: row groups, rows decoded (every row of each row group read, as Arrow
-    decodes them), and bytes read from the shard files (counted by :class:`CountingFile`)."""
+    decodes them), and bytes read from the shard files (counted by :class:`~monojsg.storage.CountingFile`)."""
 
     row_groups: int = 0
     rows: int = 0
     bytes: int = 0
-
-
-class CountingFile(io.RawIOBase):
-    """A read-only file that counts the bytes read through it into ``stats.bytes`` (and closes ``raw``)."""
-
-    def __init__(self, raw: Any, stats: ReadStats) -> None:
-        super().__init__()
-        self.raw, self.stats = raw, stats
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self.raw.seek(offset, whence)
-
-    def tell(self) -> int:
-        return self.raw.tell()
-
-    def read(self, n: int = -1) -> bytes:
-        data = self.raw.read(n)
-        self.stats.bytes += len(data)
-        return data
-
-    def readinto(self, b: Any) -> int:
-        data = self.read(len(b))
-        b[: len(data)] = data
-        return len(data)
-
-    def close(self) -> None:
-        if not self.closed:
-            self.raw.close()
-        super().close()
 
 
 def manifest_digest(manifest: Manifest) -> str:
@@ -223,7 +187,7 @@ class ShardSource:
     def open(self, si: int) -> pq.ParquetFile:
         """Shard ``si`` as a ``ParquetFile`` (its footer from construction; cached copy when configured).
 
-        Reads go through a :class:`CountingFile` (``stats.bytes``); at most ``open_files`` files stay
+        Reads go through a :class:`~monojsg.storage.CountingFile` (``stats.bytes``); at most ``open_files`` files stay
         open (the least recently used is closed).
         """
         self.own_process()
@@ -245,7 +209,7 @@ class ShardSource:
                     local = self._cached(si)
                     raw = open(local, "rb") if local is not None else storage.open_input(f.uri, self.storage_options)  # noqa: SIM115
                     pre_buffer = local is None
-                pf = pq.ParquetFile(pa.PythonFile(CountingFile(raw, self.stats), mode="r"), metadata=self.meta[si],
+                pf = pq.ParquetFile(pa.PythonFile(storage.CountingFile(raw, self.stats), mode="r"), metadata=self.meta[si],
                                     pre_buffer=pre_buffer)  # fmt: skip
                 break
             except FileNotFoundError:  # evicted from the cache between get and open: fetch again

@@ -47,6 +47,7 @@ receive a URI string build one client each and reuse it.
 from __future__ import annotations
 
 import errno as _errno
+import io
 import json
 import os
 import threading
@@ -61,6 +62,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 __all__ = [
+    "CountingFile",
     "FileStat",
     "StorageError",
     "OPTIONS_ENV",
@@ -336,6 +338,43 @@ def open_output(uri: str | os.PathLike[str], storage_options: dict[str, Any] | N
         return fs.open_output_stream(path)
     except (OSError, pa.ArrowException) as exc:
         raise _wrap(uri, exc) from None
+
+
+class CountingFile(io.RawIOBase):
+    """A read-only file over ``raw`` (a :func:`open_input` file) that adds the bytes read through it to
+    ``stats.bytes`` (any object with an int ``bytes`` attribute), and closes ``raw``: what a reader asked of a
+    store (the loader's read counters, the Waymo reader's bytes per converted frame)."""
+
+    def __init__(self, raw: Any, stats: Any) -> None:
+        super().__init__()
+        self.raw, self.stats = raw, stats
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.raw.read(n)
+        self.stats.bytes += len(data)
+        return data
+
+    def readinto(self, b: Any) -> int:
+        data = self.read(len(b))
+        b[: len(data)] = data
+        return len(data)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.raw.close()
+        super().close()
 
 
 def read_bytes(uri: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> bytes:

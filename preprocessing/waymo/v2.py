@@ -110,39 +110,9 @@ def list_segments(root: str | os.PathLike[str], split: str) -> list[str]:
     return sorted(names)
 
 
-class CountingFile:
-    """A read-only file object over a pyarrow file that counts the bytes read through it (:attr:`bytes_read`)."""
-
-    def __init__(self, inner: pa.NativeFile, counter: list[int]) -> None:
-        self.inner, self.counter = inner, counter
-        self.closed = False
-
-    def read(self, n: int = -1) -> bytes:
-        b = self.inner.read() if n is None or n < 0 else self.inner.read(n)
-        self.counter[0] += len(b)
-        return b
-
-    def seek(self, pos: int, whence: int = 0) -> int:
-        return self.inner.seek(pos, whence)
-
-    def tell(self) -> int:
-        return self.inner.tell()
-
-    def size(self) -> int:
-        return self.inner.size()
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def writable(self) -> bool:
-        return False
-
-    def close(self) -> None:
-        self.closed = True
-        self.inner.close()
+@dataclass
+class _ReadCount:
+    bytes: int = 0  # what the reader asked of its files (storage.CountingFile adds to it)
 
 
 def row_groups_for(pf: pq.ParquetFile, wanted: np.ndarray) -> list[int] | None:
@@ -278,7 +248,7 @@ class SegmentReader:
         self.camera_name = int(camera_name)
         self.returns = tuple(returns)
         self.paths: dict[str, str] = {}
-        self._read_counter = [0]
+        self._counter = _ReadCount()
         self._metadata: dict[str, pq.FileMetaData] = {}
         for comp in REQUIRED + OPTIONAL:
             p = component_path(root, split, comp, segment)
@@ -294,13 +264,13 @@ class SegmentReader:
     @property
     def bytes_read(self) -> int:
         """Bytes read from the segment's files so far (what an object store would serve)."""
-        return self._read_counter[0]
+        return self._counter.bytes
 
     @contextmanager
     def _file(self, comp: str, streamed: bool = False) -> Iterator[pq.ParquetFile]:
         """The component's file, open for the ``with`` block."""
         try:
-            source = CountingFile(storage.open_input(self.paths[comp]), self._read_counter)
+            source = storage.CountingFile(storage.open_input(self.paths[comp]), self._counter)
         except OSError as exc:
             raise self._err(comp, f"cannot be opened ({exc})", "io") from None
         try:
