@@ -122,17 +122,19 @@ def test_stdin_script_with_one_worker_converts_in_process(kitti_sample_root, tmp
 
 def test_ctrl_c_stops_workers_and_leaves_complete_shards(kitti_sample_root, tmp_path):
     root = tmp_path / "k"
-    repeated_kitti_tree(kitti_sample_root, root, 48)
+    # long enough that the job is still running when its journal first lists 2 shards, even on a loaded
+    # machine (where the journal's rewrites are spaced further apart, see engine.commit.COMMIT_SPACING)
+    repeated_kitti_tree(kitti_sample_root, root, 96)
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "monojsg", "preprocess", "kitti", "--root-path", str(root), "--out-dir", str(out),
            "--frames-per-shard", "2", "--workers", "2", "--no-progress"]
     at, rc, err = signal_when_committed(cmd, out, 2, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
     assert at is not None and rc == 130 and "Traceback" not in err and "rerun with --resume" in err, err[-3000:]
     done = journal_entries(out)
-    assert 2 <= len(done) < 24 and not list(out.glob("*.tmp")) and not list(out.glob("manifest-*.json"))
+    assert 2 <= len(done) < 48 and not list(out.glob("*.tmp")) and not list(out.glob("manifest-*.json"))
     assert sorted(p.name for p in out.glob("*.parquet")) == done and not list(out.glob("*.lease"))
-    s = preprocess_kitti(root, out, frames_per_shard=2, resume=True, progress=False, log=lambda m: None)
-    assert s["frames"] == 48 and s["shards_reused"] == len(done)
+    s = preprocess_kitti(root, out, frames_per_shard=2, resume=True, workers=2, progress=False, log=lambda m: None)
+    assert s["frames"] == 96 and s["shards_reused"] == len(done)
 
 
 def _clean(root: Path, tmp_path: Path) -> Path:
