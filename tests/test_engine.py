@@ -300,3 +300,34 @@ def test_in_process_conversion_runs_with_one_blas_thread():
     with blas_threads(1):
         assert [g() for g in getters] == [1] * len(getters)
     assert [g() for g in getters] == before
+
+
+def test_ctrl_c_while_a_worker_starts_is_not_lost():
+    """A Ctrl-C that lands while a local worker is being started reaches the job (SIGINT is blocked in the
+    starting thread, not ignored process-wide, around the start; the worker is born with it blocked and
+    ignores it), and the job's handler and signal mask are as before."""
+    from monojsg.preprocessing.engine.executors import LocalExecutor
+
+    ex = LocalExecutor(2)
+    real_ctx = ex.ctx
+
+    class CtrlCDuringStart:
+        Pipe = staticmethod(real_ctx.Pipe)
+
+        @staticmethod
+        def Process(*args, **kwargs):
+            proc = real_ctx.Process(*args, **kwargs)
+            start = proc.start
+
+            def start_with_ctrl_c() -> None:
+                os.kill(os.getpid(), signal.SIGINT)  # the user's Ctrl-C, in the middle of the start
+                start()
+
+            proc.start = start_with_ctrl_c
+            return proc
+
+    ex.ctx = CtrlCDuringStart()
+    with pytest.raises(KeyboardInterrupt):  # raised during or right after the start (ignored before)
+        ex._stop([ex._spawn()])
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])

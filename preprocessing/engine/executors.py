@@ -9,7 +9,8 @@ byte-identical; they differ only in where the runner runs:
   dies (the OOM killer's SIGKILL, a segfault) is noticed at once through its process sentinel:
   its task is retried on a fresh worker up to ``max_retries`` times, then the job fails with an
   error naming the task and the cause ("worker killed by signal 9 (SIGKILL), possibly out of
-  memory"). The other workers go on undisturbed. Workers ignore SIGINT: on Ctrl-C the parent
+  memory"). The other workers go on undisturbed. Workers ignore SIGINT (they are started with it
+  blocked, so a Ctrl-C during a start is neither lost by the job nor raised in the worker): on Ctrl-C the parent
   stops them (SIGTERM) and the job keeps only complete shards, without tracebacks from workers.
 - :class:`RayExecutor`: one Ray task per shard on ``ray.init(address=...)`` (a running cluster)
   or a local Ray instance, with Ray's own retries of tasks whose worker died
@@ -148,6 +149,9 @@ class InProcessExecutor:
 def _worker_main(conn) -> None:
     """Body of a local worker: run the tasks it is sent, one at a time, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    # Born with SIGINT blocked (see LocalExecutor._spawn): a Ctrl-C that arrived while it started is
+    # pending here and is discarded now that SIGINT is ignored.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     def tick(n: int) -> None:
         conn.send(("tick", n))
@@ -199,22 +203,30 @@ class LocalExecutor:
         proc = self.ctx.Process(target=_worker_main, args=(child,), daemon=True, name="monojsg-worker")
         saved = {k: os.environ.get(k) for k in WORKER_ENV}
         os.environ.update({k: os.environ.get(k) or v for k, v in WORKER_ENV.items()})
-        try:
-            old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the child starts with SIGINT ignored
-        except ValueError:  # not the main thread
-            old_int = None
+        # The child is born with SIGINT blocked (the mask survives exec), so a Ctrl-C while it starts
+        # up cannot raise in its bootstrap; _worker_main ignores it, then unblocks. Blocking (not
+        # ignoring) it here keeps a Ctrl-C that lands during the start pending for this process: it
+        # is delivered when the mask is restored.
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             proc.start()
+        except BaseException:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+            raise
         finally:
-            if old_int is not None:
-                signal.signal(signal.SIGINT, old_int)
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
         child.close()
-        return _Worker(proc, parent)
+        worker = _Worker(proc, parent)
+        try:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)  # a pending Ctrl-C is raised here
+        except BaseException:
+            self._stop([worker])  # the caller never sees this worker: stop it before going on
+            raise
+        return worker
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
             on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
