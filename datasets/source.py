@@ -13,7 +13,6 @@ one the worker needs now (pyarrow releases the GIL while it decompresses).
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import threading
@@ -28,7 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import MANIFEST_NAME, Manifest, ShardError, check_schema_version
+from monojsg.schema import Manifest, ShardError, check_schema_version, find_manifest, shard_folder
 
 from .cache import ShardCache
 from .config import DEFAULT_DOWNLOAD_AHEAD, DEFAULT_READ_AHEAD
@@ -76,46 +75,11 @@ class ShardFile:
 @dataclass
 class ReadStats:
     """What one process read: row groups, rows decoded (every row of each row group read, as Arrow
-    decodes them), and bytes read from the shard files (counted by :class:`CountingFile`)."""
+    decodes them), and bytes read from the shard files (counted by :class:`~monojsg.storage.CountingFile`)."""
 
     row_groups: int = 0
     rows: int = 0
     bytes: int = 0
-
-
-class CountingFile(io.RawIOBase):
-    """A read-only file that counts the bytes read through it into ``stats.bytes`` (and closes ``raw``)."""
-
-    def __init__(self, raw: Any, stats: ReadStats) -> None:
-        super().__init__()
-        self.raw, self.stats = raw, stats
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self.raw.seek(offset, whence)
-
-    def tell(self) -> int:
-        return self.raw.tell()
-
-    def read(self, n: int = -1) -> bytes:
-        data = self.raw.read(n)
-        self.stats.bytes += len(data)
-        return data
-
-    def readinto(self, b: Any) -> int:
-        data = self.read(len(b))
-        b[: len(data)] = data
-        return len(data)
-
-    def close(self) -> None:
-        if not self.closed:
-            self.raw.close()
-        super().close()
 
 
 def manifest_digest(manifest: Manifest) -> str:
@@ -135,6 +99,8 @@ class ShardSource:
         root: shard directory (local path or URI).
         storage_options: passed to :func:`monojsg.storage.resolve`.
         cache_dir, cache_bytes: a local cache for remote shards (``None``: stream them).
+        open_files: files kept open per process.
+        split: the split's manifest, in a folder that holds several (:func:`~monojsg.schema.find_manifest`).
         open_files: files kept open per process (LRU; an evicted file is closed).
         download_ahead: with a cache, shards downloaded ahead of need at once (:meth:`prefetch`).
     """
@@ -146,12 +112,13 @@ class ShardSource:
         cache_dir: str | os.PathLike[str] | None = None,
         cache_bytes: int = 0,
         open_files: int = 8,
+        split: str | None = None,
         download_ahead: int = DEFAULT_DOWNLOAD_AHEAD,
     ) -> None:
-        self.root = os.fspath(root)
         self.storage_options = dict(storage_options or {})
-        self.manifest = Manifest.read(self.root, self.storage_options)
-        self.manifest_uri = storage.join(self.root, MANIFEST_NAME)
+        self.manifest_uri = find_manifest(root, split, storage_options=self.storage_options)
+        self.root = shard_folder(root)
+        self.manifest = Manifest.read(self.manifest_uri, self.storage_options)
         self.open_files = max(1, int(open_files))
         self.download_ahead = max(1, int(download_ahead))
         self.digest = manifest_digest(self.manifest)
@@ -220,7 +187,7 @@ class ShardSource:
     def open(self, si: int) -> pq.ParquetFile:
         """Shard ``si`` as a ``ParquetFile`` (its footer from construction; cached copy when configured).
 
-        Reads go through a :class:`CountingFile` (``stats.bytes``); at most ``open_files`` files stay
+        Reads go through a :class:`~monojsg.storage.CountingFile` (``stats.bytes``); at most ``open_files`` files stay
         open (the least recently used is closed).
         """
         self.own_process()
@@ -242,7 +209,7 @@ class ShardSource:
                     local = self._cached(si)
                     raw = open(local, "rb") if local is not None else storage.open_input(f.uri, self.storage_options)  # noqa: SIM115
                     pre_buffer = local is None
-                pf = pq.ParquetFile(pa.PythonFile(CountingFile(raw, self.stats), mode="r"), metadata=self.meta[si],
+                pf = pq.ParquetFile(pa.PythonFile(storage.CountingFile(raw, self.stats), mode="r"), metadata=self.meta[si],
                                     pre_buffer=pre_buffer)  # fmt: skip
                 break
             except FileNotFoundError:  # evicted from the cache between get and open: fetch again

@@ -90,9 +90,9 @@ def test_test_equals_eval_kitti_on_the_label_files(kitti_run, kitti_sample_root,
 
 def test_test_split_shards_and_errors(kitti_run, tmp_path, capsys):
     base, cfg_path, ckpt = kitti_run
-    # --split NAME: the shard set of that name beside data.val_shards
-    assert main(["test", str(cfg_path), str(ckpt), "--split", "sample_train", "--out-dir", str(tmp_path / "t"),
-                 "--no-progress", "--quiet"]) == 0  # fmt: skip
+    # --shards DIR: another shard set than data.val_shards
+    assert main(["test", str(cfg_path), str(ckpt), "--shards", str(base / "shards" / "sample_train"), "--out-dir",
+                 str(tmp_path / "t"), "--no-progress", "--quiet"]) == 0  # fmt: skip
     assert "(kitti sample_train, 3 frames" in capsys.readouterr().out
     assert sorted(p.stem for p in (tmp_path / "t" / "results").glob("*.txt")) == ["000000", "000003", "000007"]
     assert main(["test", str(cfg_path), str(ckpt), "--shards", str(tmp_path / "nope")]) == 2

@@ -117,13 +117,15 @@ def infer_shards(
     progress: bool = True,
     on_batch: Callable[[dict, dict], None] | None = None,
     timing_file: str | os.PathLike | None = None,
+    split: str | None = None,
 ) -> dict[str, Any]:
     """Run ``net`` over every frame of ``shards`` (the first ``max_frames``), write one result file per
     frame into ``out_dir`` and ``timing_file`` (default ``out_dir/timing.json``: per-image model time,
     forward + decoding and the refinement when on; frames/s; peak memory); returns that summary.
 
     ``resume`` skips frames whose result file exists; ``warmup`` batches are left out of the timing;
-    ``on_batch(outputs, batch)`` sees every batch's raw outputs (e.g. a depth report).
+    ``on_batch(outputs, batch)`` sees every batch's raw outputs (e.g. a depth report); ``split``: the split
+    to read when the folder holds several.
     Raises ShardError / ValueError for unreadable shards.
     """
     from monojsg.datasets import ShardFrames, collate
@@ -134,7 +136,7 @@ def infer_shards(
 
     model, device = net.model, net.device
     loader_cfg = LoaderConfig.from_dict(dict(net.cfg.data.loader))
-    with ShardFrames(shards, loader_cfg, augment=False) as frames:
+    with ShardFrames(shards, loader_cfg, augment=False, split=split) as frames:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         ids = frames.frame_ids

@@ -61,7 +61,7 @@ def run_validation(trainer, loader) -> dict[str, Any]:
     metrics: dict[str, Any] = {"frames": len(dets), "detections": int(sum(len(d) for d in dets.values()))}
     gt = trainer.val_gt
     if gt is None and trainer.cfg.data.val_shards:
-        gt = read_shard_ground_truth(trainer.cfg.data.val_shards)
+        gt = read_shard_ground_truth(trainer.cfg.data.val_shards, split=trainer.cfg.data.val_split)
         trainer.val_gt = gt
     if gt:
         gt = {k: v for k, v in gt.items() if k in dets}

@@ -1,5 +1,6 @@
 """Argument groups the commands share, defined once: ``--set``, ``--threads``, ``--device``,
-``--no-progress``, ``--storage-options`` and the options of a preprocessing job.
+``--no-progress``, ``--storage-options`` and the options of a preprocessing job (with
+:func:`job_kwargs`, what they give ``run_job``, and :data:`INTERRUPTED`, what a job says on Ctrl-C).
 
 Each ``add_*`` adds its flags to a command's parser (the command still chooses its defaults where
 they differ, e.g. ``--threads 1`` for a benchmark); :func:`apply_threads` is the one place that
@@ -58,7 +59,9 @@ def add_job_arguments(p: argparse.ArgumentParser, unit: str, inputs: str) -> Non
         unit: what one task converts ("shard", "segment"). inputs: what the fingerprint reads of the
             input ("input files'", "the segment's files'").
     """
-    p.add_argument("--out-dir", required=True, help="output folder (or URI) for the shards and manifest.json")
+    p.add_argument("--out-dir", required=True,
+                   help="output folder (or URI) for the shards and the split's manifest; any number of splits and "
+                        "datasets may share one (docs/engine.md)")
     p.add_argument("--workers", type=int, default=1,
                    help=f"1: convert in this process; N: N worker processes (or N CPUs of a local Ray instance), each "
                         f"converting whole {unit}s (output does not depend on it)")  # fmt: skip
@@ -69,10 +72,34 @@ def add_job_arguments(p: argparse.ArgumentParser, unit: str, inputs: str) -> Non
     p.add_argument("--max-retries", type=int, default=1,
                    help=f"retries of a {unit} whose worker died (OOM kill, crash) before the job fails naming it")
     p.add_argument("--resume", action="store_true",
-                   help=f"reuse shards whose fingerprint matches (config, code, schema version, {inputs} sizes and "
-                        "mtimes); prints what is reused and why the rest is redone")  # fmt: skip
+                   help=f"reuse shards whose fingerprint matches (config, code, library versions, schema version, "
+                        f"{inputs} paths relative to --root-path, sizes and mtimes) and the shards a failed or killed "
+                        "run finished (its journal); prints what is reused and why the rest is redone")  # fmt: skip
     p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
                    help=f"bad input: stop with a non-zero exit code naming the file ({unit}), or record it as "
-                        "skipped in the manifest and go on")  # fmt: skip
+                        "skipped in the manifest with its cause (data, io; a task that kills its worker on every "
+                        "attempt: worker) and go on")  # fmt: skip
+    p.add_argument("--fingerprint", choices=("stat", "content"), default="stat",
+                   help="how --resume recognises unchanged input files: stat = path relative to --root-path, size and "
+                        "mtime (keeps working after cp -a / rsync -a to another place); content = also the sha256 of "
+                        "their bytes (for copies that do not keep mtimes; reads every input once more)")
+    p.add_argument("--break-lease", action="store_true",
+                   help="take this split's lease even if another job seems to hold it (use only when that job is dead: "
+                        "a dead holder's lease is taken over by itself once its heartbeat is older than its expiry, "
+                        "or at once on the same host)")
+    p.add_argument("--rebuild-manifest", action="store_true",
+                   help="if the split's manifest is corrupt (not JSON), rebuild it from the shards' own footers (each "
+                        "records its key, fingerprint and data checksum) instead of refusing")
     add_progress(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+#: What a preprocessing job prints when interrupted (``{out}``: its output folder).
+INTERRUPTED = ("interrupted: the committed dataset in {out} is unchanged; the shards finished so far are in this "
+               "split's journal — rerun with --resume to go on")
+
+
+def job_kwargs(args: argparse.Namespace) -> dict:
+    """The keyword arguments of ``monojsg.preprocessing.engine.run_job`` the job options give."""
+    return {"fingerprint_mode": args.fingerprint, "break_lease": args.break_lease,
+            "rebuild_manifest": args.rebuild_manifest}

@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gt", help="ground-truth table (Parquet)")
     parser.add_argument("--pred", help="prediction table (Parquet)")
     parser.add_argument("--shards", help="Waymo shard directory (instead of --gt)")
+    parser.add_argument("--split", default=None,
+                        help="with --shards: the split, when the directory holds several")
     parser.add_argument("--results", help="directory of KITTI result files R/<frame_id>.txt (with --shards)")
     parser.add_argument("--mode", choices=("3d", "let"), default="3d", help="3D AP/APH or camera-only LET-AP/APH/APL")
     parser.add_argument(
@@ -66,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
             if not args.results:
                 print("error: --shards needs --results (the `monojsg infer` output directory)", file=sys.stderr)
                 return 2
-            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=cfg.point_counts)
+            gt, pred, summary = load_shards_and_results(args.shards, args.results, point_counts=cfg.point_counts,
+                                                        split=args.split)
             print(summary.describe(cfg.point_counts))
             if args.save_tables:
                 write_box_table(f"{args.save_tables}/gt.parquet", gt, "gt")

@@ -27,7 +27,9 @@ uses the shards' lidar and 'gt' their labels at test time.
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="CKPT", help="checkpoint written by `monojsg train` (last.pt, ...)")
-    parser.add_argument("--shards", required=True, help="shard directory (with manifest.json) to run on")
+    parser.add_argument("--shards", required=True, help="shard directory written by 'monojsg preprocess' to run on")
+    parser.add_argument("--split", default=None,
+                        help="the split to read when the directory holds several (train and val written into one folder)")
     parser.add_argument("--out-dir", required=True, help="where the result files and timing.json go")
     parser.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
     add_overrides(parser, "override a config value of the checkpoint, e.g. model.refine.top_k=50")
@@ -95,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = infer_shards(net, args.shards, args.out_dir, batch_size=args.batch_size, max_frames=args.max_frames,
                                warmup=args.warmup, resume=args.resume, progress=not args.no_progress,
-                               on_batch=None if depth_rep is None else depth_rep.update)  # fmt: skip
+                               on_batch=None if depth_rep is None else depth_rep.update, split=args.split)  # fmt: skip
     except KeyError as exc:  # e.g. noc_source=lidar on shards without lidar NOC, or a depth report without labels
         print(f"error: {args.shards}: {exc.args[0]}", file=sys.stderr)
         return 2

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from monojsg.cli.args import add_job_arguments
+from monojsg.cli.args import INTERRUPTED, add_job_arguments, job_kwargs
 
 HELP = "turn a KITTI object-detection tree into Parquet shards (images, labels, NOC targets, visible masks)"
 DESCRIPTION = (
     "One-time job. For every frame: the original image bytes, P2 and lidar->camera, every label (DontCare "
     "kept), the visible mask of each object (filled projection of its 3D box minus nearer objects, as COCO "
     "RLE) and its NOC samples (z-buffered lidar points inside the box enlarged by --box-margin, ground band "
-    "excluded). Output: <out-dir>/kitti-<split>-NNNNN.parquet and manifest.json (schema version, config, "
-    "checksums, fingerprints, skipped frames). The output is the same whatever --workers and --backend; a dead "
+    "excluded). Output: <out-dir>/kitti-<split>-NNNNN-<job id>.parquet and manifest-kitti-<split>.json (schema "
+    "version, config, checksums, fingerprints, skipped frames); other splits in the same folder are left alone, and "
+    "the previous dataset stays readable until the new one is committed. The output is the same whatever --workers "
+    "and --backend; a dead "
     "worker's shard is retried; --resume reuses the shards whose fingerprint (config, code, input files) still "
     "matches. Jobs: docs/preprocessing.md; schema: docs/schema.md; geometry: docs/geometry.md."
 )
@@ -69,13 +71,13 @@ def run(args: argparse.Namespace) -> int:
             backend=args.backend,
             ray_address=args.ray_address,
             max_retries=args.max_retries,
+            **job_kwargs(args),
         )
     except (DataFormatError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
-              file=sys.stderr)
+        print(INTERRUPTED.format(out=args.out_dir), file=sys.stderr)
         return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

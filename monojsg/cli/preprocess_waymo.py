@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from monojsg.cli.args import add_job_arguments
+from monojsg.cli.args import INTERRUPTED, add_job_arguments, job_kwargs
 
 HELP = "turn Waymo Open Dataset segments (v2 Parquet, or v1 TFRecord without TensorFlow) into Parquet shards"
 DESCRIPTION = (
-    "One-time job, one shard per segment (<out-dir>/waymo-<split>-<segment>.parquet + manifest.json), the same "
+    "One-time job, one shard per segment (<out-dir>/waymo-<split>-<segment>-<job id>.parquet + manifest-waymo-<split>.json), the same "
     "schema as KITTI. For every --frame-stride-th frame of each segment: the camera's JPEG bytes untouched, P2 "
     "from the intrinsics (the distortion is stored in its own column and ignored, as the paper and its peers "
     "do), lidar_to_cam (vehicle -> KITTI-style camera frame), the labelled vehicles / pedestrians / cyclists in "
@@ -54,8 +54,11 @@ def format_summary(s: dict) -> str:
         f"wall {s['wall_s']:.1f} s, {s['frames_per_s']} frames/s of converted frames ({s['frames_per_s_per_worker']} "
         f"per worker, {s['executor']} x{s['workers']}), peak RSS per worker {s['peak_rss_mb_per_worker']} MB",
     ]
+    by = s.get("skipped_by_cause", {})
+    lines.append(f"skipped: {len(s.get('skipped', []))} (data {by.get('data', 0)}, io {by.get('io', 0)}, "
+                 f"worker {by.get('worker', 0)}); read {s.get('input_mb_read_per_frame')} MB per converted frame")
     for sk in s.get("skipped", []):
-        lines.append(f"skipped: {sk['reason']}")
+        lines.append(f"  [{sk.get('cause', 'data')}] {sk['reason']}")
     return "\n".join(lines)
 
 
@@ -84,13 +87,13 @@ def run(args: argparse.Namespace) -> int:
             max_retries=args.max_retries,
             segments=None if args.segments is None else [s for s in args.segments.split(",") if s],
             progress=not args.no_progress,
+            **job_kwargs(args),
         )
     except (DataFormatError, JobError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"interrupted: {args.out_dir}/manifest.json lists the complete shards; rerun with --resume to go on",
-              file=sys.stderr)
+        print(INTERRUPTED.format(out=args.out_dir), file=sys.stderr)
         return 130
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0

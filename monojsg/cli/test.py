@@ -9,7 +9,8 @@ from monojsg.cli.args import add_device, add_overrides, add_progress
 HELP = "test a checkpoint: inference over the validation shards, then KITTI AP or the Waymo metrics"
 DESCRIPTION = """\
 mmdetection3d's `tools/test.py CONFIG CKPT` for monojsg: build CONFIG's model with the weights of
-CKPT, run it over CONFIG's data.val_shards (or --shards DIR, or --split NAME beside them), and
+CKPT, run it over CONFIG's data.val_shards (or --shards DIR; --split NAME where the folder holds
+several splits), and
 evaluate the results against the ground truth the shards store, with the official protocols:
 
   KITTI  AP|R40 and AP|R11 for 2D, BEV, 3D and AOS (the values `monojsg eval kitti` gives on the
@@ -26,7 +27,7 @@ A shard set without labels (KITTI testing/) gets its result files only. The step
 `monojsg infer` then `monojsg eval kitti|waymo`.
 
   monojsg test kitti_cpu runs/kitti_cpu/last.pt
-  monojsg test kitti_monojsg_stage2 runs/kitti_monojsg_stage2/last.pt --split train
+  monojsg test kitti_monojsg_stage2 runs/kitti_monojsg_stage2/last.pt --shards runs/shards/kitti/train
 """
 
 
@@ -37,8 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("checkpoint", metavar="CKPT", help="checkpoint written by `monojsg train` (WORK_DIR/last.pt)")
     p.add_argument("--shards", metavar="DIR", help="shard directory to test instead of data.val_shards")
     p.add_argument("--split", metavar="NAME",
-                   help="test the shard set NAME beside data.val_shards (or inside --shards DIR), e.g. --split train "
-                        "for runs/shards/kitti/train")  # fmt: skip
+                   help="the split to test when the shard folder holds several (default: data.val_split with the "
+                        "config's val shards)")  # fmt: skip
     p.add_argument("--out-dir", metavar="D", help="where results/, timing.json, metrics.json and eval.txt go "
                                                   "(default: CKPT's folder/test/<shard folder>)")  # fmt: skip
     p.add_argument("--no-refine", action="store_true", help="the detector alone, without the refinement")
@@ -54,23 +55,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Waymo: vehicle IoU threshold (default 0.7 with --mode 3d, 0.5 with let)")
     p.add_argument("--quiet", action="store_true", help="KITTI: print only the compact table, not the devkit's blocks")
     add_progress(p)
-
-
-def test_shards(cfg_val: str | None, shards: str | None, split: str | None) -> str:
-    """The shard directory to test: ``shards`` or the config's ``data.val_shards``, or with ``split`` the
-    folder of that name beside the config's val shards (inside ``shards`` when given)."""
-    import os
-
-    if split:
-        base = shards if shards else (os.path.dirname(os.fspath(cfg_val).rstrip("/")) if cfg_val else None)
-        if not base:
-            raise ValueError("--split needs --shards DIR or a config with data.val_shards")
-        return os.path.join(base, split)
-    if shards:
-        return shards
-    if not cfg_val:
-        raise ValueError("the config has no data.val_shards: pass --shards DIR")
-    return os.fspath(cfg_val)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,21 +79,25 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_config(resolve_config_path(args.config), args.overrides)
-        shards = test_shards(cfg.data.val_shards, args.shards, args.split)
-        manifest = Manifest.read(shards)
+        shards = args.shards or cfg.data.val_shards
+        if not shards:
+            raise ValueError("the config has no data.val_shards: pass --shards DIR")
+        split = args.split or (None if args.shards else cfg.data.val_split)
+        manifest = Manifest.read(shards, split=split)
     except (ConfigError, ShardError, ValueError) as exc:
         return fail(str(exc))
     threads = args.threads or cfg.train.threads
     if threads > 0:
         torch.set_num_threads(threads)
-    out = Path(args.out_dir) if args.out_dir else Path(args.checkpoint).parent / "test" / Path(shards.rstrip("/")).name
+    name = Path(str(shards).rstrip("/")).name + (f"_{split}" if split else "")
+    out = Path(args.out_dir) if args.out_dir else Path(args.checkpoint).parent / "test" / name
     results = out / "results"
     t0 = time.perf_counter()
     try:
         net = load_inference_model(args.checkpoint, cfg=cfg, no_refine=args.no_refine, inputs_for=from_config,
                                    device=args.device)
         timing = infer_shards(net, shards, results, batch_size=args.batch_size, resume=args.resume,
-                              progress=not args.no_progress, timing_file=out / "timing.json")  # fmt: skip
+                              progress=not args.no_progress, timing_file=out / "timing.json", split=split)  # fmt: skip
     except (CheckpointError, KeyError) as exc:
         return fail(str(exc))
     except (ShardError, FileNotFoundError, ValueError) as exc:
@@ -124,11 +112,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if manifest.dataset == "waymo":
             wcfg = WaymoEvalConfig.for_mode(args.mode, args.vehicle_iou)
-            gt, pred, conv = load_shards_and_results(shards, results, point_counts=wcfg.point_counts)
+            gt, pred, conv = load_shards_and_results(shards, results, point_counts=wcfg.point_counts, split=split)
             result = evaluate_waymo(gt, pred, wcfg)
             table = conv.describe(wcfg.point_counts) + "\n" + result.format_report()
         else:
-            result = evaluate_kitti_shards(shards, results)
+            result = evaluate_kitti_shards(shards, results, split=split)
             table = ("" if args.quiet else result.format_report()) + result.headline()
     except (DataFormatError, ShardError, ValueError) as exc:
         return fail(str(exc))

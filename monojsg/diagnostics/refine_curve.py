@@ -161,7 +161,7 @@ def refine_curve(cfg_path: str | Path, overrides: list[str], out_dir: str | Path
             cfg.data.val_shards = val_shards
             loader = build_loader(cfg, "val", DistInfo())
             if gt is None:
-                gt = read_shard_ground_truth(val_shards)
+                gt = read_shard_ground_truth(val_shards, split=cfg.data.val_split)
             torch.manual_seed(seed)  # the evaluation's NOC noise draws
             res = evaluate_refinement(model, loader, torch.device("cpu"), cfg.model.classes, gt,
                                       max_frames=max_val_frames)  # fmt: skip

@@ -4,7 +4,6 @@ whatever the number of frames."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from monojsg import storage
-from monojsg.schema import Manifest, ShardError, opened_shard
+from monojsg.schema import Manifest, ShardError, opened_shard, shard_folder
 
 from .aggregate import ChangeTracker, SetAggregates
 from .tables import LIDAR_COLUMN, TABLE_COLUMNS, extra_count_columns, row_group_tables, skipped_frames_table
@@ -32,11 +31,11 @@ def iter_row_groups(root: str | Path, columns: list[str]) -> Iterator[RowGroup]:
     """Every row group of the shard set in manifest order, projected to ``columns`` (those present).
 
     One shard file is open at a time (closed before the next is opened, or when the iteration stops)."""
-    root = os.fspath(root)
     man = Manifest.read(root)
+    folder = shard_folder(root)
     first = 0
     for entry in man.shards:
-        path = storage.join(root, entry.file)
+        path = storage.join(folder, entry.file)
         with opened_shard(path, expected_bytes=entry.num_bytes, listed=True) as pf:
             have = [c for c in columns if c in pf.schema_arrow.names]
             for rg in range(pf.metadata.num_row_groups):
@@ -85,7 +84,7 @@ def scan_shard_set(
     extras: list[str] = []
     if man.shards:
         try:
-            with opened_shard(storage.join(root, man.shards[0].file)) as pf:
+            with opened_shard(storage.join(shard_folder(root), man.shards[0].file)) as pf:
                 extras = extra_count_columns(pf.schema_arrow.names)
         except ShardError:
             pass  # iter_row_groups names the file and the problem

@@ -9,7 +9,8 @@ byte-identical; they differ only in where the runner runs:
   dies (the OOM killer's SIGKILL, a segfault) is noticed at once through its process sentinel:
   its task is retried on a fresh worker up to ``max_retries`` times, then the job fails with an
   error naming the task and the cause ("worker killed by signal 9 (SIGKILL), possibly out of
-  memory"). The other workers go on undisturbed. Workers ignore SIGINT: on Ctrl-C the parent
+  memory"). The other workers go on undisturbed. Workers ignore SIGINT (they are started with it
+  blocked, so a Ctrl-C during a start is neither lost by the job nor raised in the worker): on Ctrl-C the parent
   stops them (SIGTERM) and the job keeps only complete shards, without tracebacks from workers.
 - :class:`RayExecutor`: one Ray task per shard on ``ray.init(address=...)`` (a running cluster)
   or a local Ray instance, with Ray's own retries of tasks whose worker died
@@ -17,9 +18,12 @@ byte-identical; they differ only in where the runner runs:
   ``on_error="fail"``, a bug, Ctrl-C). The output folder must be reachable from every node: a
   shared file system, or an object-store URI.
 
-``run(tasks, runner, on_outcome, on_tick, poll)``: ``on_outcome(task, outcome)`` is called in this
-process as each task ends (it may raise :class:`~.tasks.JobError` to stop the job);
+``run(tasks, runner, on_outcome, on_tick, poll, on_dead)``: ``on_outcome(task, outcome)`` is called in
+this process as each task ends (it may raise :class:`~.tasks.JobError` to stop the job);
 ``on_tick(n)`` reports converted frames for progress; ``poll()`` is called regularly while waiting.
+A task whose worker died ``max_retries`` + 1 times raises :class:`~.tasks.JobError` naming it, or,
+when ``on_dead(task, cause, exit_code)`` is given (``--on-error skip``), is handed to it and the job
+goes on with the other tasks (the job records the task's frames as skipped, cause ``worker``).
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ POLL_S = 0.2
 STOP_GRACE_S = 3.0
 
 OnOutcome = Callable[[ShardTask, TaskOutcome], None]
+#: ``(task, cause, exit code or None)`` of a task that killed its worker on every attempt.
+OnDead = Callable[[ShardTask, str, "int | None"], None]
 
 
 def _noop(*_a: Any) -> None:
@@ -122,7 +128,8 @@ class InProcessExecutor:
         return None
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:  # a task that kills this process ends the job
         with blas_threads(1):
             for task in tasks:
                 try:
@@ -142,6 +149,9 @@ class InProcessExecutor:
 def _worker_main(conn) -> None:
     """Body of a local worker: run the tasks it is sent, one at a time, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    # Born with SIGINT blocked (see LocalExecutor._spawn): a Ctrl-C that arrived while it started is
+    # pending here and is discarded now that SIGINT is ignored.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     def tick(n: int) -> None:
         conn.send(("tick", n))
@@ -183,6 +193,7 @@ class LocalExecutor:
         self.log = log or (lambda m: print(m, file=sys.stderr))
         self.ctx = mp.get_context("spawn")  # no fork: the parent may hold pyarrow / BLAS threads
         self.retries: list[str] = []
+        self.on_dead: OnDead | None = None
 
     def start(self) -> None:
         return None  # workers start with the first tasks
@@ -192,25 +203,35 @@ class LocalExecutor:
         proc = self.ctx.Process(target=_worker_main, args=(child,), daemon=True, name="monojsg-worker")
         saved = {k: os.environ.get(k) for k in WORKER_ENV}
         os.environ.update({k: os.environ.get(k) or v for k, v in WORKER_ENV.items()})
-        try:
-            old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the child starts with SIGINT ignored
-        except ValueError:  # not the main thread
-            old_int = None
+        # The child is born with SIGINT blocked (the mask survives exec), so a Ctrl-C while it starts
+        # up cannot raise in its bootstrap; _worker_main ignores it, then unblocks. Blocking (not
+        # ignoring) it here keeps a Ctrl-C that lands during the start pending for this process: it
+        # is delivered when the mask is restored.
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             proc.start()
+        except BaseException:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+            raise
         finally:
-            if old_int is not None:
-                signal.signal(signal.SIGINT, old_int)
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
         child.close()
-        return _Worker(proc, parent)
+        worker = _Worker(proc, parent)
+        try:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)  # a pending Ctrl-C is raised here
+        except BaseException:
+            self._stop([worker])  # the caller never sees this worker: stop it before going on
+            raise
+        return worker
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:
+        self.on_dead = on_dead
         queue = deque(range(len(tasks)))
         attempts = [0] * len(tasks)
         pool: list[_Worker] = []
@@ -274,8 +295,12 @@ class LocalExecutor:
         if w.ticks:
             on_tick(-w.ticks)  # its frames will be converted again
         if attempts[i] > self.max_retries:
-            raise JobError(f"{task.label}: {cause} (pid {w.proc.pid}); gave up after {attempts[i]} attempt(s) "
-                           f"(--max-retries {self.max_retries})")
+            msg = (f"{task.label}: {cause} (pid {w.proc.pid}); gave up after {attempts[i]} attempt(s) "
+                   f"(--max-retries {self.max_retries})")
+            if self.on_dead is None:
+                raise JobError(msg)
+            self.on_dead(task, msg, w.proc.exitcode)
+            return
         msg = f"warning: {task.label}: {cause} (pid {w.proc.pid}); retrying ({attempts[i]}/{self.max_retries})"
         self.retries.append(msg)
         self.log(msg)
@@ -357,7 +382,8 @@ class RayExecutor:
             self._owned = False
 
     def run(self, tasks: Sequence[ShardTask], runner: TaskRunner, on_outcome: OnOutcome,
-            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop) -> None:
+            on_tick: Callable[[int], None] = _noop, poll: Callable[[], None] = _noop,
+            on_dead: OnDead | None = None) -> None:
         import ray
         from ray import exceptions as rex
 
@@ -376,9 +402,13 @@ class RayExecutor:
                         raise JobError(f"{task.label}: internal error in a Ray worker: {exc}") from None
                     except (rex.WorkerCrashedError, rex.OutOfMemoryError, rex.NodeDiedError, rex.ObjectLostError,
                             rex.RayError) as exc:
-                        raise JobError(f"{task.label}: Ray worker died ({type(exc).__name__}: "
-                                       f"{str(exc).splitlines()[0] if str(exc) else ''}); gave up after "
-                                       f"{self.max_retries + 1} attempt(s) (--max-retries {self.max_retries})") from None
+                        msg = (f"{task.label}: Ray worker died ({type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0] if str(exc) else ''}); gave up after "
+                               f"{self.max_retries + 1} attempt(s) (--max-retries {self.max_retries})")
+                        if on_dead is None:
+                            raise JobError(msg) from None
+                        on_dead(task, msg, None)
+                        continue
                     on_tick(outcome.frames + len(outcome.skipped))
                     on_outcome(task, outcome)
                 poll()

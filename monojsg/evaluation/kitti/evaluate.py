@@ -321,16 +321,18 @@ SHARD_GT_COLUMNS = ("obj_class", "obj_truncated", "obj_occluded", "obj_alpha", "
                     "obj_location", "obj_rotation_y")  # fmt: skip
 
 
-def read_shard_ground_truth(shards: str | os.PathLike, frame_ids: Iterable[str] | None = None) -> dict[str, KittiObjects]:
+def read_shard_ground_truth(
+    shards: str | os.PathLike, frame_ids: Iterable[str] | None = None, split: str | None = None
+) -> dict[str, KittiObjects]:
     """The labelled objects a shard set stores, as KITTI objects by frame id (every frame, or those of
-    ``frame_ids``). For KITTI these are the ``label_2`` objects as ``monojsg preprocess kitti`` read
+    ``frame_ids``; ``split``: the split to read when the folder holds several). For KITTI these are the ``label_2`` objects as ``monojsg preprocess kitti`` read
     them (DontCare included, float64 as in the file), so that :func:`evaluate_kitti` gives the values
     it gives on the label files; for Waymo the camera-frame boxes of ``monojsg preprocess waymo``."""
     from monojsg.schema import ShardReader
 
     wanted = None if frame_ids is None else set(frame_ids)
     out: dict[str, KittiObjects] = {}
-    with ShardReader(shards, columns=SHARD_GT_COLUMNS) as reader:
+    with ShardReader(shards, columns=SHARD_GT_COLUMNS, split=split) as reader:
         for i in range(len(reader)):
             rec = reader[i]
             if wanted is None or rec.frame_id in wanted:
@@ -343,6 +345,7 @@ def evaluate_kitti_shards(
     pred_dir: str | os.PathLike,
     classes: Sequence[str] | str = DEFAULT_CLASSES,
     *,
+    split: str | None = None,
     dontcare_all_metrics: bool = False,
 ) -> KittiEvalResult:
     """:func:`evaluate_kitti` of the result files in ``pred_dir`` against the labels stored in a KITTI
@@ -351,12 +354,12 @@ def evaluate_kitti_shards(
     shard set that is not KITTI or has no labels (the test split)."""
     from monojsg.schema import Manifest, ShardError
 
-    m = Manifest.read(shards)
+    m = Manifest.read(shards, split=split)
     if m.dataset != "kitti":
         raise ShardError(f"{shards}: a {m.dataset!r} shard set, not KITTI (monojsg preprocess kitti)")
     if m.config.get("labelled") is False:
         raise ShardError(f"{shards}: split {m.split!r} has no labels (KITTI testing/); nothing to evaluate")
-    gt = read_shard_ground_truth(shards)
+    gt = read_shard_ground_truth(shards, split=split)
     return evaluate_kitti(gt, read_result_files(pred_dir, gt), classes, dontcare_all_metrics=dontcare_all_metrics)
 
 
