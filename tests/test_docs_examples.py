@@ -38,13 +38,16 @@ TINY_TRAIN = [*TINY_MODEL, "train.max_iters=2", "optim.warmup_iters=1", "data.nu
 
 WRAPPER = f"""#!{sys.executable}
 import sys
+
 from monojsg.cli import main
-argv = sys.argv[1:]
-if argv[:1] == ["train"]:
-    argv += ["--set", *{TINY_TRAIN!r}]
-elif argv[:1] == ["test"]:
-    argv += ["--set", *{TINY_MODEL!r}]
-sys.exit(main(argv))
+
+if __name__ == "__main__":  # worker processes (--workers N) start by importing this script
+    argv = sys.argv[1:]
+    if argv[:1] == ["train"]:
+        argv += ["--set", *{TINY_TRAIN!r}]
+    elif argv[:1] == ["test"]:
+        argv += ["--set", *{TINY_MODEL!r}]
+    sys.exit(main(argv))
 """
 
 
