@@ -61,8 +61,23 @@ elif command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; the
   say "3/4 torch, the default (CUDA) build since an NVIDIA GPU is present, with pip from: $SOURCES"
   "$VPY" -m pip install torch
 else
-  say "3/4 torch==$TORCH_CPU_VERSION, the CPU build (no GPU here), with pip from: $SOURCES"
-  "$VPY" -m pip install "torch==$TORCH_CPU_VERSION"
+  # PyPI's Linux torch wheels bundle CUDA (gigabytes); PyTorch's own CPU index serves the +cpu build,
+  # which pip prefers to PyPI's (a local version sorts above the plain one). It is used only when it
+  # answers, so a machine without it (a mirror, an offline wheel folder) is not slowed by retries.
+  TORCH_CPU_INDEX="${MONOJSG_TORCH_CPU_INDEX:-https://download.pytorch.org/whl/cpu}"
+  if "$VPY" -c "import sys, urllib.request; urllib.request.urlopen(sys.argv[1].rstrip('/') + '/torch/', timeout=5)" \
+      "$TORCH_CPU_INDEX" >/dev/null 2>&1; then
+    say "3/4 torch==$TORCH_CPU_VERSION, the CPU build (no GPU here), with pip from: PyTorch's CPU index ($TORCH_CPU_INDEX); $SOURCES"
+    "$VPY" -m pip install "torch==$TORCH_CPU_VERSION" --extra-index-url "$TORCH_CPU_INDEX"
+  else
+    say "3/4 torch==$TORCH_CPU_VERSION, the CPU build (no GPU here), with pip from: $SOURCES" \
+        "(PyTorch's CPU index $TORCH_CPU_INDEX does not answer; set MONOJSG_TORCH_CPU_INDEX to another)"
+    "$VPY" -m pip install "torch==$TORCH_CPU_VERSION"
+  fi
+  if [ "$("$VPY" -c 'import torch; print(torch.version.cuda is None)')" != "True" ]; then
+    say "warning: pip's sources gave a CUDA build of torch (a large download this machine cannot use);" \
+        "point MONOJSG_TORCH_CPU_INDEX at an index that serves torch==$TORCH_CPU_VERSION+cpu and rerun after 'rm -rf .venv'"
+  fi
 fi
 say "4/4 monojsg (editable, this folder) and its dependencies with the dev extra (pyproject.toml), with pip from: $SOURCES"
 "$VPY" -m pip install -e ".[dev]"
