@@ -255,21 +255,21 @@ def test_old_shard_reads_and_eval_names_the_missing_column(converted, tmp_path, 
     assert "validation-00000.parquet" in err and "obj_num_lidar_points_in_box" in err and "re-run" in err
 
 
-def test_v1_frame_without_range_images_warns_once_and_is_counted(waymo_sample_root, tmp_path):
+def test_v1_frame_without_range_images_warns_once_and_is_counted(waymo_sample_root, tmp_path, capsys):
     src = waymo_sample_root / "v1" / "pvps_data_one_frame.tfrecord"
     seg = SegmentSource(fmt="v1", root=str(src.parent), split="training", segment="pvps", source=str(src),
                         camera_name=1, frame_stride=1, returns=(1, 2), margin=0.1, min_lidar_points=1,
                         keep_lidar=True)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a message on stderr, not a Python warning
         res = run_task(ShardTask("s.parquet", "segment pvps", seg, seg.inputs()), str(tmp_path))
     assert res.failure is None and res.entry is not None and res.entry.num_rows == 1
     assert res.counts["frames_without_lidar"] == 1
-    msgs = [str(w.message) for w in caught if "no lidar point" in str(w.message)]
-    assert len(msgs) == 1 and "pvps" in msgs[0]
+    msgs = [m for m in capsys.readouterr().err.splitlines() if "no lidar point" in m]
+    assert len(msgs) == 1 and "pvps" in msgs[0] and msgs[0].startswith("warning: ")
 
 
-def test_no_lidar_warning_is_once_per_segment():
+def test_no_lidar_warning_is_once_per_segment(capsys):
     from monojsg.preprocessing.waymo.frame import NoLidarFrames
 
     rec = FrameRecord(dataset="waymo", split="s", frame_id="seg/1", image=b"", image_format="jpeg", image_height=2,
@@ -281,12 +281,10 @@ def test_no_lidar_warning_is_once_per_segment():
                       noc_uv=np.zeros((0, 2), np.float32), noc_xyz=np.zeros((0, 3), np.float32),
                       noc_depth=np.zeros(0, np.float32), lidar_xyz=np.zeros((0, 3), np.float32))
     c = NoLidarFrames("seg")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        for _ in range(3):
-            c.observe(rec, 0)
-        c.observe(rec, 10)
-    assert c.count == 3 and len(caught) == 1
+    for _ in range(3):
+        c.observe(rec, 0)
+    c.observe(rec, 10)
+    assert c.count == 3 and capsys.readouterr().err.count("no lidar point") == 1
 
 
 def test_eval_refuses_shards_of_another_dataset(tmp_path, capsys):

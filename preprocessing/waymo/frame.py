@@ -15,7 +15,7 @@ is projected onto the camera's x–z plane; ``obj_box2d`` and ``obj_truncated`` 
 
 from __future__ import annotations
 
-import warnings
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,7 +243,7 @@ class NoLidarFrames:
     """Counts the frames of one segment that have no lidar point in the camera, and warns once.
 
     A v1 record without range images (like the real v1 sample) converts to a row with no NOC
-    samples; that must not pass silently. Use one per segment: :meth:`observe` each converted row;
+    samples; that must not pass silently (one ``warning:`` line on stderr). Use one per segment: :meth:`observe` each converted row;
     :attr:`count` is what the job reports per segment (summed into the job summary).
     """
 
@@ -260,9 +260,9 @@ class NoLidarFrames:
             return
         self.count += 1
         if self.count == 1:
-            warnings.warn(
-                f"segment {self.segment}: frame {record.frame_id} has no lidar point in the {self.camera} camera "
-                "(a v1 record without range images?); its rows get no NOC samples. Further such frames of this "
-                "segment are only counted (frames_without_lidar in the summary).",
-                stacklevel=2,
+            print(  # a message for the user (like the job's other warnings), not a Python warning with a source line
+                f"warning: segment {self.segment}: frame {record.frame_id} has no lidar point in the {self.camera} "
+                "camera (a v1 record without range images?); its rows get no NOC samples. Further such frames of "
+                "this segment are only counted (frames_without_lidar in the summary).",
+                file=sys.stderr, flush=True,
             )
